@@ -1,0 +1,1 @@
+"""Reusable parts shared by the algorithms: trial history buffers, trial wrappers and callbacks."""
