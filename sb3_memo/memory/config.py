@@ -1,0 +1,162 @@
+"""The memory core's configuration: one validated dataclass for every variant and ablation."""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+from typing import Any, Literal
+
+Variant = Literal["memo", "rmt", "fct"]
+VARIANTS: tuple[str, ...] = ("memo", "rmt", "fct")
+MLP_KINDS: tuple[str, ...] = ("gelu", "gated")
+
+
+@dataclass
+class MemoConfig:
+    """
+    Configuration of :class:`~sb3_memo.memory.MemoTransformer`.
+
+    The defaults are a small CPU-friendly model; :meth:`paper` gives the paper's preset
+    (4 layers, 8 heads, d=256, MLP 1024, ``l_seg=256``, ``l_sum=32``).
+
+    :param variant: ``"memo"`` accumulates the summaries of every finished segment as memory,
+        ``"rmt"`` keeps only the latest summary (re-encoded alone at positions ``0..l_sum-1``),
+        ``"fct"`` is a full-context transformer without summaries.
+    :param d_model: Width of the residual stream (the size of every token).
+    :param n_layers: Number of transformer blocks.
+    :param n_heads: Number of attention heads; ``d_model / n_heads`` must be even for RoPE.
+    :param d_ff: Hidden width of the MLP.
+    :param mlp: ``"gelu"`` (two linear layers) or ``"gated"`` (LLaMA-style ``down(gelu(gate(x)) * up(x))``).
+    :param l_seg: Segment length: a summary is written every ``l_seg`` steps (memo and rmt).
+    :param l_sum: Number of summary tokens written at each segment close (memo and rmt).
+    :param seg_jitter: Segment-length randomisation for training: each ``forward_trials`` call in
+        training mode draws one length uniformly in ``[(1 - seg_jitter) l_seg, (1 + seg_jitter) l_seg]``.
+        Acting, eval mode and refresh always use ``l_seg``. ``0`` turns it off.
+    :param dropout: Dropout on attention weights and on both residual branches (training only).
+    :param depth_dropout: Probability of skipping a whole block (both residual branches) for a
+        training forward call, one draw per block per call. Kept blocks are rescaled by
+        ``1 / (1 - depth_dropout)`` so that train and eval residual magnitudes match.
+    :param inter_episode_attention: ``False`` is the no-IEA baseline (``fct`` only): a token
+        attends only to tokens of its own inner episode within the trial.
+    :param tbptt_segments: If set to ``k``, gradients flow through at most ``k`` segments of memory:
+        the memory is detached every ``k`` segments (truncated BPTT with ``k1 = k2 = k``, the
+        paper's AC-TBTT baseline). ``None`` keeps gradients through every summary.
+    :param direct_kv: Ablation: use the summary queries' per-layer KV directly as memory instead
+        of re-encoding the summaries through the stack (memo and rmt).
+    :param stream_window: Streaming KV budget ``T`` for acting. Memo keeps the newest
+        ``T - l_seg`` memory tokens plus the current segment; fct keeps the newest ``T`` tokens.
+        Positions are not re-indexed. ``None`` keeps everything.
+    :param rope_base: RoPE frequency base.
+    :param norm_eps: RMSNorm epsilon.
+    """
+
+    variant: Variant = "memo"
+    d_model: int = 64
+    n_layers: int = 2
+    n_heads: int = 4
+    d_ff: int = 256
+    mlp: str = "gelu"
+    l_seg: int = 64
+    l_sum: int = 8
+    seg_jitter: float = 0.2
+    dropout: float = 0.0
+    depth_dropout: float = 0.0
+    inter_episode_attention: bool = True
+    tbptt_segments: int | None = None
+    direct_kv: bool = False
+    stream_window: int | None = None
+    rope_base: float = 10000.0
+    norm_eps: float = 1e-6
+
+    def __post_init__(self) -> None:
+        self.validate()
+
+    @classmethod
+    def paper(cls, **overrides: Any) -> MemoConfig:
+        """
+        The paper's preset: 4 layers, 8 heads, ``d_model=256``, gated MLP of 1024, ``l_seg=256``, ``l_sum=32``.
+
+        :param overrides: Fields to change, e.g. ``variant="fct"``.
+        :return: The validated config.
+        """
+        preset = dict(d_model=256, n_layers=4, n_heads=8, d_ff=1024, mlp="gated", l_seg=256, l_sum=32)
+        preset.update(overrides)
+        return cls(**preset)
+
+    @property
+    def head_dim(self) -> int:
+        return self.d_model // self.n_heads
+
+    @property
+    def uses_summaries(self) -> bool:
+        return self.variant != "fct"
+
+    @property
+    def memory_budget(self) -> int | None:
+        """How many memory tokens acting keeps (``None``: all)."""
+        if self.stream_window is None:
+            return None
+        return self.stream_window - self.l_seg if self.uses_summaries else self.stream_window
+
+    def replace(self, **changes: Any) -> MemoConfig:
+        """
+        A validated copy with some fields changed.
+
+        :param changes: Fields to change.
+        :return: The new config.
+        """
+        return dataclasses.replace(self, **changes)
+
+    def validate(self) -> None:
+        """Raise a ``ValueError`` naming the fix for any inconsistent setting."""
+        if self.variant not in VARIANTS:
+            raise ValueError(f"Unknown memory variant {self.variant!r}: use one of {VARIANTS}.")
+        if self.mlp not in MLP_KINDS:
+            raise ValueError(f"Unknown mlp {self.mlp!r}: use one of {MLP_KINDS}.")
+        for name in ("d_model", "n_layers", "n_heads", "d_ff"):
+            if int(getattr(self, name)) <= 0:
+                raise ValueError(f"{name} must be a positive integer, got {getattr(self, name)}.")
+        if self.d_model % self.n_heads != 0:
+            raise ValueError(
+                f"d_model={self.d_model} is not divisible by n_heads={self.n_heads}: choose n_heads dividing d_model."
+            )
+        if self.head_dim % 2 != 0:
+            raise ValueError(
+                f"RoPE needs an even head dimension, but d_model/n_heads = {self.head_dim}: "
+                "change d_model or n_heads so that d_model / n_heads is even."
+            )
+        if self.l_seg <= 0:
+            raise ValueError(f"l_seg must be > 0, got {self.l_seg}: set the segment length to a positive number of steps.")
+        if self.uses_summaries:
+            if self.l_sum <= 0:
+                raise ValueError(
+                    f"l_sum must be > 0 for variant {self.variant!r}, got {self.l_sum}; use variant='fct' for no summaries."
+                )
+            if self.l_sum >= self.l_seg:
+                raise ValueError(
+                    f"l_sum={self.l_sum} >= l_seg={self.l_seg}: summaries must compress a segment, so choose l_sum < l_seg."
+                )
+        if not 0.0 <= self.seg_jitter < 1.0:
+            raise ValueError(f"seg_jitter must be in [0, 1), got {self.seg_jitter}.")
+        for name in ("dropout", "depth_dropout"):
+            if not 0.0 <= getattr(self, name) < 1.0:
+                raise ValueError(f"{name} must be in [0, 1), got {getattr(self, name)}.")
+        if not self.inter_episode_attention and self.variant != "fct":
+            raise ValueError(
+                "inter_episode_attention=False (no-IEA) is defined for variant='fct' only: "
+                "Memo summaries carry information across episodes by design. Set variant='fct' or keep it True."
+            )
+        if self.tbptt_segments is not None and self.tbptt_segments < 1:
+            raise ValueError(f"tbptt_segments must be >= 1 or None, got {self.tbptt_segments}.")
+        if self.direct_kv and not self.uses_summaries:
+            raise ValueError("direct_kv is an ablation of the summary re-encoding: use it with variant 'memo' or 'rmt'.")
+        if self.stream_window is not None:
+            if self.variant == "rmt":
+                raise ValueError("stream_window applies to 'memo' and 'fct'; rmt already holds a constant memory.")
+            if self.stream_window <= 0:
+                raise ValueError(f"stream_window must be > 0, got {self.stream_window}.")
+            if self.uses_summaries and self.stream_window <= self.l_seg:
+                raise ValueError(
+                    f"stream_window={self.stream_window} <= l_seg={self.l_seg} leaves no room for memory: "
+                    f"use stream_window > l_seg, e.g. l_seg + k * l_sum (the paper uses 1024 = 24 * 32 + 256)."
+                )

@@ -1,0 +1,165 @@
+"""
+The transformer block, written once for both the cached acting path and the training path.
+
+The two paths differ only in where a layer's keys and values come from and go to. That is the
+:class:`KVSource` a block is given: the acting path writes into a preallocated per-env cache
+(:class:`~sb3_memo.memory.state.CacheKV`), the training path concatenates onto keys carried in
+the autograd graph (:class:`ConcatKV`).
+"""
+
+from __future__ import annotations
+
+from typing import Protocol
+
+import torch as th
+import torch.nn.functional as F
+from torch import nn
+
+from sb3_memo.memory.config import MemoConfig
+
+
+class KVSource(Protocol):
+    """Where one layer reads and writes keys and values."""
+
+    def extend(self, k: th.Tensor, v: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
+        """Store the new tokens' ``(B, H, q, hd)`` keys/values and return everything to attend to."""
+        ...
+
+
+class ConcatKV:
+    """
+    Attend to a carried prefix plus the new tokens; remember the new tokens' KV.
+
+    :param prefix_k: ``(B, H, m, hd)`` keys to attend to before the new tokens (or ``None``).
+    :param prefix_v: Matching values.
+    """
+
+    def __init__(self, prefix_k: th.Tensor | None, prefix_v: th.Tensor | None) -> None:
+        self.prefix_k, self.prefix_v = prefix_k, prefix_v
+        self.new_k: th.Tensor | None = None
+        self.new_v: th.Tensor | None = None
+
+    def extend(self, k: th.Tensor, v: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
+        self.new_k, self.new_v = k, v
+        if self.prefix_k is None or self.prefix_k.shape[2] == 0:
+            return k, v
+        return th.cat([self.prefix_k, k], dim=2), th.cat([self.prefix_v, v], dim=2)
+
+
+class RMSNorm(nn.Module):
+    """
+    Root-mean-square layer norm with a learned gain.
+
+    :param dim: Feature dimension.
+    :param eps: Added to the mean square for stability.
+    """
+
+    def __init__(self, dim: int, eps: float = 1e-6) -> None:
+        super().__init__()
+        self.eps = eps
+        self.weight = nn.Parameter(th.ones(dim))
+
+    def forward(self, x: th.Tensor) -> th.Tensor:
+        return x * th.rsqrt(x.pow(2).mean(-1, keepdim=True) + self.eps) * self.weight
+
+
+def rope_angles(positions: th.Tensor, head_dim: int, base: float) -> tuple[th.Tensor, th.Tensor]:
+    """
+    Cos/sin tables for arbitrary per-token positions (Memo positions are not ``arange``).
+
+    :param positions: ``(B, T)`` integer positions.
+    :param head_dim: Attention head dimension (even).
+    :param base: RoPE frequency base.
+    :return: ``cos, sin`` of shape ``(B, 1, T, head_dim // 2)``.
+    """
+    inv_freq = base ** (-th.arange(0, head_dim, 2, device=positions.device, dtype=th.float32) / head_dim)
+    angles = positions.to(th.float32)[:, None, :, None] * inv_freq  # (B, 1, T, hd/2)
+    return angles.cos(), angles.sin()
+
+
+def apply_rope(x: th.Tensor, cos: th.Tensor, sin: th.Tensor) -> th.Tensor:
+    """Rotate ``(B, H, T, hd)`` queries or keys by their positions (rotate-half convention)."""
+    x1, x2 = x.chunk(2, dim=-1)
+    return th.cat([x1 * cos - x2 * sin, x1 * sin + x2 * cos], dim=-1).to(x.dtype)
+
+
+def attend(q: th.Tensor, k: th.Tensor, v: th.Tensor, mask: th.Tensor, dropout_p: float = 0.0) -> th.Tensor:
+    """
+    The one attention function of the package.
+
+    :param q: ``(B, H, q, hd)`` queries.
+    :param k: ``(B, H, k, hd)`` keys.
+    :param v: ``(B, H, k, hd)`` values.
+    :param mask: ``(B, 1, q, k)`` boolean, ``True`` where a query may attend. It encodes causality
+        (bottom-right aligned when ``q < k``), padding, memory windows and episode boundaries; every
+        query row must allow at least one key.
+    :param dropout_p: Attention-weight dropout (training only).
+    :return: ``(B, H, q, hd)``.
+    """
+    return F.scaled_dot_product_attention(q, k, v, attn_mask=mask, dropout_p=dropout_p)
+
+
+class CausalSelfAttention(nn.Module):
+    """
+    Multi-head attention with RoPE over a :class:`KVSource`.
+
+    :param config: The memory config.
+    """
+
+    def __init__(self, config: MemoConfig) -> None:
+        super().__init__()
+        self.n_heads, self.head_dim = config.n_heads, config.head_dim
+        self.qkv = nn.Linear(config.d_model, 3 * config.d_model, bias=False)
+        self.proj = nn.Linear(config.d_model, config.d_model, bias=False)
+        self.dropout = config.dropout
+
+    def forward(self, x: th.Tensor, cos: th.Tensor, sin: th.Tensor, mask: th.Tensor, kv: KVSource) -> th.Tensor:
+        B, T, C = x.shape
+        q, k, v = self.qkv(x).view(B, T, 3, self.n_heads, self.head_dim).permute(2, 0, 3, 1, 4)  # 3 x (B, H, T, hd)
+        q, k = apply_rope(q, cos, sin), apply_rope(k, cos, sin)
+        k_all, v_all = kv.extend(k, v)  # (B, H, K, hd)
+        y = attend(q, k_all, v_all, mask, self.dropout if self.training else 0.0)
+        return self.proj(y.transpose(1, 2).reshape(B, T, C))
+
+
+class MLP(nn.Module):
+    """
+    GELU MLP, or the LLaMA gated variant ``down(gelu(gate(x)) * up(x))``.
+
+    :param config: The memory config.
+    """
+
+    def __init__(self, config: MemoConfig) -> None:
+        super().__init__()
+        self.gated = config.mlp == "gated"
+        self.up = nn.Linear(config.d_model, config.d_ff, bias=False)
+        self.gate = nn.Linear(config.d_model, config.d_ff, bias=False) if self.gated else None
+        self.down = nn.Linear(config.d_ff, config.d_model, bias=False)
+
+    def forward(self, x: th.Tensor) -> th.Tensor:
+        if self.gate is not None:
+            return self.down(F.gelu(self.gate(x)) * self.up(x))
+        return self.down(F.gelu(self.up(x)))
+
+
+class Block(nn.Module):
+    """
+    Pre-norm transformer block: ``x + attn(norm(x))``, then ``x + mlp(norm(x))``.
+
+    :param config: The memory config.
+    """
+
+    def __init__(self, config: MemoConfig) -> None:
+        super().__init__()
+        self.attn_norm = RMSNorm(config.d_model, config.norm_eps)
+        self.attn = CausalSelfAttention(config)
+        self.mlp_norm = RMSNorm(config.d_model, config.norm_eps)
+        self.mlp = MLP(config)
+        self.resid_dropout = nn.Dropout(config.dropout)
+
+    def forward(
+        self, x: th.Tensor, cos: th.Tensor, sin: th.Tensor, mask: th.Tensor, kv: KVSource, scale: float = 1.0
+    ) -> th.Tensor:
+        # ``scale`` rescales the residual branches of a block kept under depth dropout.
+        x = x + scale * self.resid_dropout(self.attn(self.attn_norm(x), cos, sin, mask, kv))
+        return x + scale * self.resid_dropout(self.mlp(self.mlp_norm(x)))

@@ -1,0 +1,253 @@
+"""
+``MemoState``: the per-env KV cache of the acting path.
+
+Layout of the slot axis, per layer and env::
+
+    [ segment region: l_seg obs slots + l_sum query scratch | memory ring: mem_capacity slots ]
+
+The segment region comes first so that the slots worth attending to are always the prefix
+``[0, seg_capacity + max(mem_len))``, whatever each env's memory length. ``fct`` has no segment
+region: every token goes to the memory ring. A memory token with trial-global index ``g`` lives in
+ring slot ``g % mem_capacity``; with a streaming budget the ring is exactly the budget, so writing
+the newest token evicts the oldest, and positions are never re-indexed.
+"""
+
+from __future__ import annotations
+
+import copy
+from collections.abc import Sequence
+
+import torch as th
+
+from sb3_memo.memory.config import MemoConfig
+
+
+class MemoState:
+    """
+    Preallocated per-env memory and segment KV, with valid lengths.
+
+    Resets only change lengths: stale keys stay in place but are masked out, because a zeroed key
+    would still receive softmax weight. It holds exactly the memory tokens plus the current
+    segment, never a per-step history. Create one with :meth:`zeros`.
+
+    :param config: The memory config the state belongs to.
+    :param k: ``(n_layers, B, n_heads, slots, head_dim)`` keys (RoPE already applied).
+    :param v: Matching values.
+    :param counters: Per-env ``(B,)`` integer tensors: ``seg_len``, ``mem_len``, ``mem_written``,
+        ``n_segments``, ``trial_step`` and ``episode``.
+    :param slot_episode: ``(B, slots)`` inner-episode id per slot, only for the no-IEA baseline.
+    """
+
+    COUNTERS: tuple[str, ...] = ("seg_len", "mem_len", "mem_written", "n_segments", "trial_step", "episode")
+
+    def __init__(
+        self,
+        config: MemoConfig,
+        k: th.Tensor,
+        v: th.Tensor,
+        counters: dict[str, th.Tensor],
+        slot_episode: th.Tensor | None = None,
+    ) -> None:
+        self.config = config
+        self.k, self.v = k, v
+        # seg_len: obs tokens in the current segment; mem_len: memory tokens held;
+        # mem_written: memory tokens written this trial (ring pointer, and fct's trial step);
+        # n_segments: segments closed this trial (positions use it, not mem_len, so streaming never re-indexes).
+        self.seg_len, self.mem_len, self.mem_written = counters["seg_len"], counters["mem_len"], counters["mem_written"]
+        self.n_segments, self.trial_step, self.episode = counters["n_segments"], counters["trial_step"], counters["episode"]
+        self.slot_episode = slot_episode
+
+    # ------------------------------------------------------------------ construction
+    @staticmethod
+    def seg_capacity_for(config: MemoConfig) -> int:
+        return config.l_seg + config.l_sum if config.uses_summaries else 0
+
+    @staticmethod
+    def mem_capacity_for(config: MemoConfig, max_steps: int | None = None) -> int:
+        """Memory ring slots: the streaming budget, rmt's one summary, or enough for ``max_steps``."""
+        if config.variant == "rmt":
+            return config.l_sum
+        if config.memory_budget is not None:
+            return config.memory_budget
+        if config.variant == "memo":
+            n_closes = (max_steps // config.l_seg) if max_steps is not None else 8
+            return max(n_closes, 1) * config.l_sum
+        return max(max_steps if max_steps is not None else config.l_seg, 1)
+
+    @classmethod
+    def zeros(
+        cls,
+        config: MemoConfig,
+        batch_size: int,
+        device: th.device | str = "cpu",
+        dtype: th.dtype = th.float32,
+        max_steps: int | None = None,
+    ) -> MemoState:
+        """
+        An empty state (every env at the start of a trial).
+
+        :param config: The memory config.
+        :param batch_size: Number of envs.
+        :param device: Device of the cache.
+        :param dtype: Cache dtype (float32 by default).
+        :param max_steps: Expected longest trial, to size the cache once; it grows if exceeded.
+        :return: The state.
+        """
+        slots = cls.seg_capacity_for(config) + cls.mem_capacity_for(config, max_steps)
+        shape = (config.n_layers, batch_size, config.n_heads, slots, config.head_dim)
+        counters = {name: th.zeros(batch_size, dtype=th.long, device=device) for name in cls.COUNTERS}
+        slot_episode = None
+        if not config.inter_episode_attention:
+            slot_episode = th.zeros(batch_size, slots, dtype=th.long, device=device)
+        return cls(
+            config,
+            th.zeros(shape, device=device, dtype=dtype),
+            th.zeros(shape, device=device, dtype=dtype),
+            counters,
+            slot_episode,
+        )
+
+    # ------------------------------------------------------------------ geometry
+    @property
+    def batch_size(self) -> int:
+        return self.k.shape[1]
+
+    @property
+    def device(self) -> th.device:
+        return self.k.device
+
+    @property
+    def seg_capacity(self) -> int:
+        return self.seg_capacity_for(self.config)
+
+    @property
+    def mem_capacity(self) -> int:
+        return self.k.shape[3] - self.seg_capacity
+
+    def tokens_held(self) -> th.Tensor:
+        """``(B,)`` memory tokens plus current-segment tokens held per env."""
+        return self.mem_len + self.seg_len
+
+    def bytes_held(self) -> th.Tensor:
+        """``(B,)`` bytes of KV actually held per env (keys and values, all layers)."""
+        per_token = 2 * self.k.shape[0] * self.k.shape[2] * self.k.shape[4] * self.k.element_size()
+        return self.tokens_held() * per_token
+
+    def bytes_allocated(self) -> int:
+        """Bytes of the preallocated cache, all envs."""
+        return 2 * self.k.numel() * self.k.element_size()
+
+    def memory_slots(self) -> th.Tensor:
+        """``(B, mem_capacity)`` trial-global index of the memory token in each ring slot (``-1`` if empty)."""
+        cap = self.mem_capacity
+        slot = th.arange(cap, device=self.device)
+        written = self.mem_written[:, None]
+        # The newest token with g % cap == slot, among the mem_len held ones.
+        g = written - 1 - th.remainder(written - 1 - slot, cap)
+        return th.where(g >= written - self.mem_len[:, None], g, th.full_like(g, -1))
+
+    # ------------------------------------------------------------------ updates
+    def reset(self, mask: th.Tensor) -> None:
+        """
+        Start a new trial for the envs where ``mask`` is true (lengths only; see the class doc).
+
+        :param mask: ``(B,)`` boolean.
+        """
+        if mask.any():
+            keep = ~mask.to(device=self.device, dtype=th.bool)
+            for name in self.COUNTERS:
+                getattr(self, name).mul_(keep)
+
+    def grow_memory(self, min_capacity: int) -> None:
+        """
+        Enlarge the memory ring (doubling) so it holds ``min_capacity`` tokens; only for unbounded memory.
+
+        :param min_capacity: Memory slots needed.
+        """
+        cap = self.mem_capacity
+        if min_capacity <= cap:
+            return
+        if self.config.memory_budget is not None or self.config.variant == "rmt":
+            raise RuntimeError("A bounded memory ring cannot grow.")
+        new_cap = max(min_capacity, 2 * cap)
+        extra = new_cap - cap
+        # Never wrapped (no budget), so ring slot == global index and the old slots stay valid.
+        pad = self.k.new_zeros(*self.k.shape[:3], extra, self.k.shape[4])
+        self.k, self.v = th.cat([self.k, pad], dim=3), th.cat([self.v, pad.clone()], dim=3)
+        if self.slot_episode is not None:
+            self.slot_episode = th.cat([self.slot_episode, self.slot_episode.new_zeros(self.batch_size, extra)], dim=1)
+
+    def select(self, indices: Sequence[int] | th.Tensor) -> MemoState:
+        """
+        A new state holding the given envs (copies).
+
+        :param indices: Env indices (repeats allowed, e.g. to replicate one prefilled env).
+        :return: The selected state.
+        """
+        idx = th.as_tensor(indices, dtype=th.long, device=self.device)
+        counters = {name: getattr(self, name)[idx].clone() for name in self.COUNTERS}
+        slot_episode = None if self.slot_episode is None else self.slot_episode[idx].clone()
+        return MemoState(self.config, self.k[:, idx].clone(), self.v[:, idx].clone(), counters, slot_episode)
+
+    def assign(self, indices: Sequence[int] | th.Tensor, other: MemoState) -> None:
+        """
+        Overwrite the given envs with the rows of ``other`` (same config), growing memory if needed.
+
+        :param indices: Env indices in this state.
+        :param other: A state with ``len(indices)`` envs.
+        """
+        idx = th.as_tensor(indices, dtype=th.long, device=self.device)
+        self.grow_memory(other.mem_capacity)
+        other.grow_memory(self.mem_capacity)
+        self.k[:, idx], self.v[:, idx] = other.k.to(self.k), other.v.to(self.v)
+        for name in self.COUNTERS:
+            getattr(self, name)[idx] = getattr(other, name).to(self.device)
+        if self.slot_episode is not None and other.slot_episode is not None:
+            self.slot_episode[idx] = other.slot_episode.to(self.device)
+
+    def to(self, device: th.device | str) -> MemoState:
+        """
+        A copy on another device.
+
+        :param device: Target device.
+        :return: The moved state.
+        """
+        counters = {name: getattr(self, name).to(device) for name in self.COUNTERS}
+        slot_episode = None if self.slot_episode is None else self.slot_episode.to(device)
+        return MemoState(self.config, self.k.to(device), self.v.to(device), counters, slot_episode)
+
+    def clone(self) -> MemoState:
+        return copy.deepcopy(self)
+
+    def __repr__(self) -> str:
+        return (
+            f"MemoState(variant={self.config.variant!r}, envs={self.batch_size}, "
+            f"tokens_held={self.tokens_held().tolist()}, slots={self.k.shape[3]})"
+        )
+
+
+class CacheKV:
+    """
+    :class:`~sb3_memo.memory.layers.KVSource` over one layer of a :class:`MemoState`.
+
+    New keys/values are written into their slots, then the attended slot prefix is returned.
+
+    :param state: The state.
+    :param layer: Layer index.
+    :param slots: ``(b, q)`` slot of each new token.
+    :param attend_len: Number of leading slots to attend to.
+    :param rows: Env indices this call covers (``None``: all envs).
+    """
+
+    def __init__(self, state: MemoState, layer: int, slots: th.Tensor, attend_len: int, rows: th.Tensor | None = None) -> None:
+        self.state, self.layer, self.slots, self.attend_len, self.rows = state, layer, slots, attend_len, rows
+
+    def extend(self, k: th.Tensor, v: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
+        cache_k, cache_v = self.state.k[self.layer], self.state.v[self.layer]  # (B, H, slots, hd)
+        rows = self.rows if self.rows is not None else th.arange(cache_k.shape[0], device=cache_k.device)
+        b = rows[:, None].expand_as(self.slots)
+        cache_k[b, :, self.slots] = k.transpose(1, 2).to(cache_k.dtype)  # indexed view is (b, q, H, hd)
+        cache_v[b, :, self.slots] = v.transpose(1, 2).to(cache_v.dtype)
+        if self.rows is None:
+            return cache_k[:, :, : self.attend_len].to(k.dtype), cache_v[:, :, : self.attend_len].to(v.dtype)
+        return cache_k[rows, :, : self.attend_len].to(k.dtype), cache_v[rows, :, : self.attend_len].to(v.dtype)
