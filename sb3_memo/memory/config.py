@@ -109,6 +109,11 @@ class MemoConfig:
 
     def validate(self) -> None:
         """Raise a ``ValueError`` naming the fix for any inconsistent setting."""
+        self._validate_sizes()
+        self._validate_segments()
+        self._validate_options()
+
+    def _validate_sizes(self) -> None:
         if self.variant not in VARIANTS:
             raise ValueError(f"Unknown memory variant {self.variant!r}: use one of {VARIANTS}.")
         if self.mlp not in MLP_KINDS:
@@ -125,6 +130,8 @@ class MemoConfig:
                 f"RoPE needs an even head dimension, but d_model/n_heads = {self.head_dim}: "
                 "change d_model or n_heads so that d_model / n_heads is even."
             )
+
+    def _validate_segments(self) -> None:
         if self.l_seg <= 0:
             raise ValueError(f"l_seg must be > 0, got {self.l_seg}: set the segment length to a positive number of steps.")
         if self.uses_summaries:
@@ -136,6 +143,8 @@ class MemoConfig:
                 raise ValueError(
                     f"l_sum={self.l_sum} >= l_seg={self.l_seg}: summaries must compress a segment, so choose l_sum < l_seg."
                 )
+
+    def _validate_options(self) -> None:
         if not 0.0 <= self.seg_jitter < 1.0:
             raise ValueError(f"seg_jitter must be in [0, 1), got {self.seg_jitter}.")
         for name in ("dropout", "depth_dropout"):
