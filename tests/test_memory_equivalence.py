@@ -1,0 +1,160 @@
+"""
+The heart of the suite: the cached acting path, the training path and a plain per-trial reference
+give the same outputs, for every variant, with ragged trial resets and segment closes.
+"""
+
+from __future__ import annotations
+
+import pytest
+import torch as th
+
+from memory_reference import reference
+from sb3_memo.memory import MemoConfig, MemoTransformer
+
+TOL = 1e-5
+L_SEG, L_SUM, T = 5, 3, 37  # 37 steps span 7 segments; l_seg does not divide T
+
+VARIANTS = {
+    "memo": dict(variant="memo"),
+    "memo-gated": dict(variant="memo", mlp="gated"),
+    "rmt": dict(variant="rmt"),
+    "fct": dict(variant="fct"),
+    "fct-no-iea": dict(variant="fct", inter_episode_attention=False),
+    "memo-tbptt2": dict(variant="memo", tbptt_segments=2),
+    "memo-direct-kv": dict(variant="memo", direct_kv=True),
+    "rmt-direct-kv": dict(variant="rmt", direct_kv=True),
+    "memo-stream": dict(variant="memo", stream_window=L_SEG + 2 * L_SUM),
+    "memo-stream-ragged-budget": dict(variant="memo", stream_window=L_SEG + L_SUM + 1),
+    "fct-stream": dict(variant="fct", stream_window=7),
+}
+
+
+def make_model(seed: int = 0, **kwargs) -> MemoTransformer:
+    th.manual_seed(seed)
+    cfg = MemoConfig(d_model=16, n_layers=2, n_heads=2, d_ff=32, l_seg=L_SEG, l_sum=L_SUM, **kwargs)
+    model = MemoTransformer(cfg).eval()
+    # Larger than the default init so that attention patterns (and so any mask error) matter.
+    with th.no_grad():
+        for p in model.parameters():
+            if p.dim() > 1:
+                p.normal_(0, 0.3)
+    return model
+
+
+def make_stream(B: int = 3, seed: int = 1):
+    """Per-env streams with trial resets at different steps, and inner-episode starts."""
+    g = th.Generator().manual_seed(seed)
+    x = th.randn(B, T, 16, generator=g)
+    trial_start = th.zeros(B, T, dtype=th.bool)
+    trial_start[:, 0] = True
+    trial_start[1, 13] = True
+    trial_start[2, 29] = True
+    trial_start[0, 31] = True
+    inner_start = th.rand(B, T, generator=g) < 0.15
+    return x, trial_start, inner_start
+
+
+def split_trials(x: th.Tensor, trial_start: th.Tensor, inner_start: th.Tensor):
+    """Cut each env's stream at its trial starts into padded rows, one row per trial."""
+    pieces = []
+    for b in range(x.shape[0]):
+        cuts = [t for t in range(x.shape[1]) if trial_start[b, t]] + [x.shape[1]]
+        pieces += [(b, a, e) for a, e in zip(cuts[:-1], cuts[1:])]
+    width = max(e - a for _, a, e in pieces)
+    rows = x.new_zeros(len(pieces), width, x.shape[-1])
+    inner = th.zeros(len(pieces), width, dtype=th.bool)
+    for i, (b, a, e) in enumerate(pieces):
+        rows[i, : e - a], inner[i, : e - a] = x[b, a:e], inner_start[b, a:e]
+    return rows, th.tensor([e - a for _, a, e in pieces]), inner, pieces
+
+
+def act(model: MemoTransformer, x, trial_start, inner_start):
+    state = model.initial_state(x.shape[0])
+    ys = [
+        model.step(x[:, t], state, episode_start=trial_start[:, t], inner_episode_start=inner_start[:, t])
+        for t in range(x.shape[1])
+    ]
+    return th.stack(ys, 1), state
+
+
+@pytest.mark.parametrize("name", list(VARIANTS))
+def test_step_equals_training_path_and_reference(name):
+    model = make_model(**VARIANTS[name])
+    x, trial_start, inner_start = make_stream()
+    acted, _ = act(model, x, trial_start, inner_start)
+    rows, lengths, inner, pieces = split_trials(x, trial_start, inner_start)
+    assert len(set(lengths.tolist())) >= 3  # ragged rows
+    trained, _ = model.forward_trials(rows, lengths, inner_episode_starts=inner)
+    for i, (b, a, e) in enumerate(pieces):
+        ref = reference(model, rows[i, : e - a], inner[i, : e - a])
+        th.testing.assert_close(acted[b, a:e], ref, atol=TOL, rtol=0)
+        th.testing.assert_close(trained[i, : e - a], ref, atol=TOL, rtol=0)
+    padding = th.arange(rows.shape[1])[None, :] >= lengths[:, None]
+    assert padding.any() and (trained[padding] == 0).all()
+
+
+@pytest.mark.parametrize("name", ["memo", "rmt", "memo-direct-kv"])
+@pytest.mark.parametrize("seg_len", [4, 6])
+def test_training_path_with_other_segment_length(name, seg_len):
+    """Randomised training segments: forward_trials at length s equals the reference at s."""
+    model = make_model(**VARIANTS[name])
+    x, _, _ = make_stream()
+    lengths = th.tensor([T, 23, 11])
+    out, _ = model.forward_trials(x, lengths, segment_length=seg_len)
+    for b in range(3):
+        th.testing.assert_close(out[b, : lengths[b]], reference(model, x[b, : lengths[b]], seg_len=seg_len), atol=TOL, rtol=0)
+
+
+@pytest.mark.parametrize("name", list(VARIANTS))
+def test_continuing_from_a_state_and_rebuilding_it(name):
+    """Rows that start mid-trial from a state (mid-segment, ragged), and the rebuilt acting state."""
+    model = make_model(**VARIANTS[name])
+    x, _, inner_start = make_stream()
+    B = x.shape[0]
+    no_reset = th.zeros(B, T, dtype=th.bool)
+    acted, acting_state = act(model, x, no_reset, inner_start)
+    cut = th.tensor([7, 12, 3])  # ragged, mid-segment and at a segment boundary (after 10 closes for none)
+
+    def rows_between(lo: th.Tensor, hi: th.Tensor):
+        width = int((hi - lo).max())
+        xs, inner = x.new_zeros(B, width, 16), th.zeros(B, width, dtype=th.bool)
+        for b in range(B):
+            xs[b, : hi[b] - lo[b]], inner[b, : hi[b] - lo[b]] = x[b, lo[b] : hi[b]], inner_start[b, lo[b] : hi[b]]
+        return xs, hi - lo, inner
+
+    x1, l1, i1 = rows_between(th.zeros(B, dtype=th.long), cut)
+    y1, s1 = model.forward_trials(x1, l1, inner_episode_starts=i1, return_state=True)
+    x2, l2, i2 = rows_between(cut, th.full((B,), T))
+    y2, s2 = model.forward_trials(x2, l2, state=s1, inner_episode_starts=i2, return_state=True)
+    for b in range(B):
+        th.testing.assert_close(y1[b, : l1[b]], acted[b, : cut[b]], atol=TOL, rtol=0)
+        th.testing.assert_close(y2[b, : l2[b]], acted[b, cut[b] :], atol=TOL, rtol=0)
+    for name_ in ("seg_len", "mem_len", "mem_written", "n_segments", "trial_step"):
+        assert th.equal(getattr(s2, name_), getattr(acting_state, name_)), name_
+    # The rebuilt state acts exactly like the one that stepped through the trial.
+    more = th.randn(B, 2 * L_SEG + 1, 16)
+    ya = th.stack([model.step(more[:, t], acting_state) for t in range(more.shape[1])], 1)
+    yb = th.stack([model.step(more[:, t], s2) for t in range(more.shape[1])], 1)
+    th.testing.assert_close(ya, yb, atol=TOL, rtol=0)
+
+
+def test_the_reference_catches_the_known_position_bugs():
+    """The check is sharp: AMAGO's rollout query positions (0..l_sum-1) break the equivalence."""
+    model = make_model(variant="memo")
+    x, _, _ = make_stream()
+    row = x[0]
+    correct = reference(model, row)
+    original = model._run
+
+    def amago_query_positions(tokens, positions, mask, kvs, scales=None):
+        if tokens.shape[1] == L_SUM and th.equal(tokens[0], model.summary_queries) and positions.shape[1] == L_SUM:
+            positions = th.arange(L_SUM).expand_as(positions)
+        return original(tokens, positions, mask, kvs, scales)
+
+    model._run = amago_query_positions
+    try:
+        acted, _ = act(model, x[:1], th.zeros(1, T, dtype=th.bool), th.zeros(1, T, dtype=th.bool))
+    finally:
+        model._run = original
+    assert (acted[0, L_SEG:] - correct[L_SEG:]).abs().max() > 1e-3
+    th.testing.assert_close(acted[0, :L_SEG], correct[:L_SEG], atol=TOL, rtol=0)
