@@ -5,6 +5,8 @@ give the same outputs, for every variant, with ragged trial resets and segment c
 
 from __future__ import annotations
 
+import itertools
+
 import pytest
 import torch as th
 
@@ -59,7 +61,7 @@ def split_trials(x: th.Tensor, trial_start: th.Tensor, inner_start: th.Tensor):
     pieces = []
     for b in range(x.shape[0]):
         cuts = [t for t in range(x.shape[1]) if trial_start[b, t]] + [x.shape[1]]
-        pieces += [(b, a, e) for a, e in zip(cuts[:-1], cuts[1:])]
+        pieces += [(b, a, e) for a, e in itertools.pairwise(cuts)]
     width = max(e - a for _, a, e in pieces)
     rows = x.new_zeros(len(pieces), width, x.shape[-1])
     inner = th.zeros(len(pieces), width, dtype=th.bool)

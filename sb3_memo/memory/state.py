@@ -158,18 +158,19 @@ class MemoState:
             for name in self.COUNTERS:
                 getattr(self, name).mul_(keep)
 
-    def grow_memory(self, min_capacity: int) -> None:
+    def grow_memory(self, min_capacity: int, exact: bool = False) -> None:
         """
-        Enlarge the memory ring (doubling) so it holds ``min_capacity`` tokens; only for unbounded memory.
+        Enlarge the memory ring so it holds ``min_capacity`` tokens; only for unbounded memory.
 
         :param min_capacity: Memory slots needed.
+        :param exact: Grow to exactly ``min_capacity`` instead of at least doubling (amortised growth).
         """
         cap = self.mem_capacity
         if min_capacity <= cap:
             return
         if self.config.memory_budget is not None or self.config.variant == "rmt":
             raise RuntimeError("A bounded memory ring cannot grow.")
-        new_cap = max(min_capacity, 2 * cap)
+        new_cap = min_capacity if exact else max(min_capacity, 2 * cap)
         extra = new_cap - cap
         # Never wrapped (no budget), so ring slot == global index and the old slots stay valid.
         pad = self.k.new_zeros(*self.k.shape[:3], extra, self.k.shape[4])
@@ -191,14 +192,15 @@ class MemoState:
 
     def assign(self, indices: Sequence[int] | th.Tensor, other: MemoState) -> None:
         """
-        Overwrite the given envs with the rows of ``other`` (same config), growing memory if needed.
+        Overwrite the given envs with the rows of ``other`` (same config); both grow to the larger memory.
 
         :param indices: Env indices in this state.
         :param other: A state with ``len(indices)`` envs.
         """
         idx = th.as_tensor(indices, dtype=th.long, device=self.device)
-        self.grow_memory(other.mem_capacity)
-        other.grow_memory(self.mem_capacity)
+        capacity = max(self.mem_capacity, other.mem_capacity)
+        self.grow_memory(capacity, exact=True)
+        other.grow_memory(capacity, exact=True)
         self.k[:, idx], self.v[:, idx] = other.k.to(self.k), other.v.to(self.v)
         for name in self.COUNTERS:
             getattr(self, name)[idx] = getattr(other, name).to(self.device)

@@ -216,24 +216,20 @@ class MemoTransformer(nn.Module):
         kvs: list[KVSource] = [CacheKV(state, i, slots, attend_len, sub_rows) for i in range(cfg.n_layers)]
         summaries = self._run(self.summary_queries.expand(b, l_sum, -1), query_pos, mask, kvs)
 
-        # 2. Their memory KV: the queries' own KV (direct_kv ablation) or a re-encoding pass.
-        if cfg.direct_kv:
-            new_k = [state.k[i][rows][:, :, l_seg:S] for i in range(cfg.n_layers)]
-            new_v = [state.v[i][rows][:, :, l_seg:S] for i in range(cfg.n_layers)]
-        else:
-            causal = th.ones(l_sum, l_sum, dtype=th.bool, device=dev).tril()
+        # 2. Their memory KV: the queries' own KV (direct_kv ablation) or a re-encoding pass. The
+        #    re-encoding writes into the query scratch slots (no longer needed) and attends to them
+        #    causally plus the held memory, in place: no copy or concatenation of the memory KV.
+        if not cfg.direct_kv:
             if cfg.variant == "memo":
-                m = int(mem_len.max())
-                prefix = [(state.k[i][rows][:, :, S : S + m], state.v[i][rows][:, :, S : S + m]) for i in range(cfg.n_layers)]
-                mem_ok = (th.arange(m, device=dev) < mem_len[:, None])[:, None, None, :].expand(b, 1, l_sum, m)
-                enc_mask = th.cat([mem_ok, causal.expand(b, 1, l_sum, l_sum)], dim=-1)
-                enc_pos = (n * l_sum)[:, None] + qk
-            else:
-                prefix = [(None, None)] * cfg.n_layers
-                enc_mask, enc_pos = causal.expand(b, 1, l_sum, l_sum), qk.expand(b, l_sum)
-            enc_kvs = [ConcatKV(pk, pv) for pk, pv in prefix]
+                enc_len, mem_held = attend_len, held & (ar >= S)  # (b, K): the held memory, not the segment
+            else:  # rmt re-encodes alone
+                enc_len, mem_held = S, th.zeros(b, S, dtype=th.bool, device=dev)
+            enc_mask = mem_held[:, None, None, :] | scratch[None, None, :, :enc_len]
+            enc_pos = (n * l_sum)[:, None] + qk if cfg.variant == "memo" else qk.expand(b, l_sum)
+            enc_kvs: list[KVSource] = [CacheKV(state, i, slots, enc_len, sub_rows) for i in range(cfg.n_layers)]
             self._run(summaries, enc_pos, enc_mask, enc_kvs)
-            new_k, new_v = [kv.new_k for kv in enc_kvs], [kv.new_v for kv in enc_kvs]
+        new_k = [state.k[i][rows, :, l_seg:S] for i in range(cfg.n_layers)]  # (b, H, l_sum, hd) copies
+        new_v = [state.v[i][rows, :, l_seg:S] for i in range(cfg.n_layers)]
 
         # 3. Write them into the ring (evicting the oldest under a budget) and drop the segment.
         ring = S + th.remainder(state.mem_written[rows][:, None] + qk, state.mem_capacity)  # (b, l_sum)
@@ -275,6 +271,7 @@ class MemoTransformer(nn.Module):
         inner_episode_starts: th.Tensor | None = None,
         segment_length: int | None = None,
         return_state: bool = False,
+        state_segment_length: int | None = None,
     ) -> tuple[th.Tensor, MemoState | None]:
         """
         The training and refresh path: rows of whole trials, segment by segment, with gradients
@@ -291,6 +288,9 @@ class MemoTransformer(nn.Module):
         :param inner_episode_starts: ``(B, T)`` bool, inner-episode starts (used by no-IEA).
         :param segment_length: Override the segment length (default: :meth:`draw_segment_length`).
         :param return_state: Also build the :class:`MemoState` after the last valid step of each row.
+        :param state_segment_length: Length at which the segment in progress in ``state`` closes
+            (default ``l_seg``, as for a state built by acting; pass the training length when the state
+            came from a ``forward_trials`` call at that length).
         :return: ``(B, T, d_model)`` outputs (zero past each row's length) and the state or ``None``.
         """
         cfg = self.config
@@ -315,8 +315,11 @@ class MemoTransformer(nn.Module):
             episode = (state.episode[:, None] if state is not None else zeros[:, None]) + starts.cumsum(1)
 
         memory, seg_prefix = self._memory_from_state(state, B, dev)
-        # The segment in progress in ``state`` closes at the acting length; later ones at ``s``.
-        seg_total = th.where(j > 0, cfg.l_seg, s) if cfg.uses_summaries else zeros
+        # The segment in progress in ``state`` closes at its own length; later ones at ``s``.
+        in_progress = state_segment_length if state_segment_length is not None else cfg.l_seg
+        seg_total = th.where(j > 0, in_progress, s) if cfg.uses_summaries else zeros
+        if cfg.uses_summaries and (j >= seg_total).any():
+            raise ValueError(f"state_segment_length={in_progress} is not above the state's segment fill {j.max().item()}.")
         start = zeros.clone()
         outs, gather_index, offset = [], th.zeros(B, T, dtype=th.long, device=dev), 0
         last_chunk = th.full((B,), -1, dtype=th.long, device=dev)  # -1: the state's segment, -2: closed

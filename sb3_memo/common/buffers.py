@@ -1,0 +1,368 @@
+"""
+The trial history and MemoPPO's rollout buffer.
+
+The trial history is the truth: per env, the observations of the current trial from its first
+step, kept across rollouts. Training rows, the refresh after an update and any rebuilt acting
+state are all computed from it. The rollout buffer is SB3's (same storage and GAE); only
+``get`` differs: it yields rows of per-env trial pieces, with loss steps counted in transitions.
+"""
+
+from __future__ import annotations
+
+import itertools
+from collections.abc import Generator
+from dataclasses import dataclass
+
+import numpy as np
+import torch as th
+from gymnasium import spaces
+from stable_baselines3.common.buffers import DictRolloutBuffer, RolloutBuffer
+
+from sb3_memo.common.type_aliases import MemoRolloutBufferSamples, MemoRows, MemoStates
+
+ObsArray = np.ndarray | dict[str, np.ndarray]
+
+PREFIX_MODES = ("grad", "no_grad", "state")
+
+
+class TrialHistory:
+    """
+    Per env, the observations of the ongoing trial from its first step.
+
+    :param n_envs: Number of envs.
+    :param max_steps: Keep at most this many steps per env; older steps are dropped and counted in
+        :attr:`truncated_steps` (``None``: unbounded). Training and refresh then both start the trial
+        at the oldest kept step, so they stay consistent with each other.
+    """
+
+    def __init__(self, n_envs: int, max_steps: int | None = None) -> None:
+        if max_steps is not None and max_steps <= 0:
+            raise ValueError(f"max_history must be a positive number of steps or None, got {max_steps}.")
+        self.n_envs, self.max_steps = n_envs, max_steps
+        self._chunks: list[list[np.ndarray]] = [[] for _ in range(n_envs)]
+        self.lengths = np.zeros(n_envs, dtype=np.int64)
+        self.truncated_steps = 0
+        self.truncation_events = 0
+
+    def clear(self, env: int) -> None:
+        self._chunks[env], self.lengths[env] = [], 0
+
+    def extend(self, env: int, observations: np.ndarray) -> None:
+        """
+        Append ``(k, *obs_shape)`` observations of the ongoing trial.
+
+        :param env: Env index.
+        :param observations: The new steps.
+        """
+        if len(observations) == 0:
+            return
+        self._chunks[env].append(np.array(observations, copy=True))
+        self.lengths[env] += len(observations)
+        if self.max_steps is not None and self.lengths[env] > self.max_steps:
+            drop = int(self.lengths[env] - self.max_steps)
+            self._chunks[env] = [self.get(env)[drop:]]
+            self.lengths[env] = self.max_steps
+            self.truncated_steps += drop
+            self.truncation_events += 1
+
+    def get(self, env: int) -> np.ndarray:
+        """The env's trial observations, ``(length, *obs_shape)`` (empty before its first step)."""
+        chunks = self._chunks[env]
+        if len(chunks) > 1:  # consolidate once; later reads are free
+            self._chunks[env] = chunks = [np.concatenate(chunks)]
+        return chunks[0] if chunks else np.zeros((0,))
+
+    def advance(self, observations: np.ndarray, trial_starts: np.ndarray) -> None:
+        """
+        Add a rollout: ``(n_steps, n_envs, ...)`` observations and their ``(n_steps, n_envs)`` trial-start flags.
+
+        :param observations: The rollout's observations.
+        :param trial_starts: ``True`` where an observation is the first of a trial.
+        """
+        for env in range(self.n_envs):
+            starts = np.flatnonzero(trial_starts[:, env])
+            if len(starts) > 0:
+                self.clear(env)
+                self.extend(env, observations[starts[-1] :, env])
+            else:
+                self.extend(env, observations[:, env])
+
+
+class DictTrialHistory:
+    """
+    :class:`TrialHistory` for Dict observations (one history per key).
+
+    :param n_envs: Number of envs.
+    :param keys: Observation keys.
+    :param max_steps: See :class:`TrialHistory`.
+    """
+
+    def __init__(self, n_envs: int, keys: list[str], max_steps: int | None = None) -> None:
+        self.histories = {key: TrialHistory(n_envs, max_steps) for key in keys}
+        self.n_envs, self.max_steps = n_envs, max_steps
+
+    @property
+    def lengths(self) -> np.ndarray:
+        return next(iter(self.histories.values())).lengths
+
+    @property
+    def truncated_steps(self) -> int:
+        return next(iter(self.histories.values())).truncated_steps
+
+    @property
+    def truncation_events(self) -> int:
+        return next(iter(self.histories.values())).truncation_events
+
+    def clear(self, env: int) -> None:
+        for h in self.histories.values():
+            h.clear(env)
+
+    def get(self, env: int) -> dict[str, np.ndarray]:
+        return {key: h.get(env) for key, h in self.histories.items()}
+
+    def advance(self, observations: dict[str, np.ndarray], trial_starts: np.ndarray) -> None:
+        for key, h in self.histories.items():
+            h.advance(observations[key], trial_starts)
+
+
+def make_trial_history(observation_space: spaces.Space, n_envs: int, max_steps: int | None = None):
+    """
+    The history matching an observation space.
+
+    :param observation_space: The env's observation space.
+    :param n_envs: Number of envs.
+    :param max_steps: See :class:`TrialHistory`.
+    :return: A :class:`TrialHistory` or a :class:`DictTrialHistory`.
+    """
+    if isinstance(observation_space, spaces.Dict):
+        return DictTrialHistory(n_envs, list(observation_space.spaces), max_steps)
+    return TrialHistory(n_envs, max_steps)
+
+
+@dataclass
+class TrainingChunk:
+    """Loss steps ``[start, end)`` of one env in this rollout, and where its trial began."""
+
+    env: int
+    start: int
+    end: int
+    trial_start: int | None  # rollout step of the trial's first step, None if it began in an earlier rollout
+
+
+class MemoRolloutBuffer(RolloutBuffer):
+    """
+    SB3's rollout buffer (storage and GAE) whose minibatches are rows of per-env trial pieces.
+
+    Each env's rollout is cut at trial starts and into chunks of at most ``chunk_len`` steps. A
+    chunk's row is its trial prefix (from the trial history and this rollout) followed by its loss
+    steps, or, with ``prefix="state"``, just its loss steps after the acting state stored at the
+    chunk start. Chunks are packed into minibatches of about ``batch_size`` loss transitions.
+
+    :param buffer_size: Steps per env per rollout (``n_steps``).
+    :param observation_space: Observation space.
+    :param action_space: Action space.
+    :param device: Device of the sampled tensors.
+    :param gae_lambda: GAE lambda.
+    :param gamma: Discount factor.
+    :param n_envs: Number of envs.
+    :param history: The trial history (prefixes of trials that began in earlier rollouts).
+    :param chunk_len: Longest run of loss steps in one row.
+    :param prefix: ``"grad"``/``"no_grad"``: rows start at their trial's first step; ``"state"``:
+        rows start from the stored acting state (see ``MemoPPO``).
+    :param prefix_grad_segments: With ``"grad"``, keep gradients only through the last ``k`` prefix segments.
+    """
+
+    def __init__(
+        self,
+        buffer_size: int,
+        observation_space: spaces.Space,
+        action_space: spaces.Space,
+        device: th.device | str = "auto",
+        gae_lambda: float = 1,
+        gamma: float = 0.99,
+        n_envs: int = 1,
+        history: TrialHistory | DictTrialHistory | None = None,
+        chunk_len: int | None = None,
+        prefix: str = "grad",
+        prefix_grad_segments: int | None = None,
+    ) -> None:
+        super().__init__(buffer_size, observation_space, action_space, device, gae_lambda, gamma, n_envs)
+        self._setup_rows(observation_space, n_envs, history, chunk_len, prefix, prefix_grad_segments)
+
+    def _setup_rows(self, observation_space, n_envs, history, chunk_len, prefix, prefix_grad_segments) -> None:
+        if prefix not in PREFIX_MODES:
+            raise ValueError(f"Unknown prefix mode {prefix!r}: use one of {PREFIX_MODES}.")
+        self.history = history if history is not None else make_trial_history(observation_space, n_envs)
+        self.chunk_len = chunk_len or self.buffer_size
+        self.prefix = prefix
+        # no_grad is a whole prefix without gradients
+        self.prefix_grad_segments = 0 if prefix == "no_grad" else prefix_grad_segments
+        self.chunk_states: dict[int, MemoStates] = {}
+        self.fresh_states = None  # callable n -> MemoStates, set by the algorithm
+
+    def reset(self) -> None:
+        super().reset()
+        self.chunk_states = {}
+
+    # ------------------------------------------------------------------ layout
+    def chunks(self) -> list[TrainingChunk]:
+        """Every env's rollout cut at trial starts and at multiples of ``chunk_len``."""
+        out = []
+        grid = set(range(0, self.buffer_size, self.chunk_len))
+        for env in range(self.n_envs):
+            starts = set(np.flatnonzero(self.episode_starts[:, env] > 0.5).tolist())
+            cuts = sorted(grid | starts | {self.buffer_size})
+            trial_start = 0 if 0 in starts else None
+            for a, b in itertools.pairwise(cuts):
+                if a in starts:
+                    trial_start = a
+                out.append(TrainingChunk(env, a, b, trial_start))
+        return out
+
+    def _pack(self, chunks: list[TrainingChunk], batch_size: int) -> list[list[TrainingChunk]]:
+        """Balance chunks over ``ceil(total / batch_size)`` minibatches (longest first, random ties)."""
+        total = sum(c.end - c.start for c in chunks)
+        n_batches = max(1, -(-total // batch_size))
+        order = np.random.permutation(len(chunks))
+        order = sorted(order, key=lambda i: -(chunks[i].end - chunks[i].start))
+        bins: list[list[TrainingChunk]] = [[] for _ in range(n_batches)]
+        loads = np.zeros(n_batches, dtype=np.int64)
+        for i in order:
+            k = int(np.argmin(loads))
+            bins[k].append(chunks[i])
+            loads[k] += chunks[i].end - chunks[i].start
+        return [bins[k] for k in np.random.permutation(n_batches) if bins[k]]
+
+    def _row_observations(self, chunk: TrainingChunk) -> tuple[ObsArray, int]:
+        """The observations of a chunk's row and the index of its first loss step."""
+        obs = self._observations()
+        e = chunk.env
+        if self.prefix == "state":
+            return _take(obs, slice(chunk.start, chunk.end), e), 0
+        begin = chunk.trial_start if chunk.trial_start is not None else 0
+        part = _take(obs, slice(begin, chunk.end), e)
+        if chunk.trial_start is None and self.history.lengths[e] > 0:
+            history = self.history.get(e)
+            part = _concat(history, part)
+            return part, int(self.history.lengths[e]) + chunk.start - begin
+        return part, chunk.start - begin
+
+    def _observations(self) -> ObsArray:
+        return self.observations
+
+    # ------------------------------------------------------------------ sampling
+    def get(self, batch_size: int | None = None) -> Generator[MemoRolloutBufferSamples, None, None]:
+        assert self.full, "The rollout buffer must be full before sampling."
+        batch_size = batch_size or self.buffer_size * self.n_envs
+        for group in self._pack(self.chunks(), batch_size):
+            yield self._get_samples(group)
+
+    def _get_samples(self, group: list[TrainingChunk]) -> MemoRolloutBufferSamples:  # type: ignore[override]
+        rows, loss_start = zip(*(self._row_observations(c) for c in group), strict=True)
+        lengths = np.array([_length(r) for r in rows])
+        t_idx = np.concatenate([np.arange(c.start, c.end) for c in group])
+        e_idx = np.concatenate([np.full(c.end - c.start, c.env) for c in group])
+        init_state = None
+        if self.prefix == "state":
+            init_state = self.fresh_states(len(group))
+            for r, c in enumerate(group):
+                if c.trial_start != c.start:  # continues the acting state stored at the chunk start
+                    init_state.assign([r], self.chunk_states[c.start].select([c.env]))
+        memo_rows = MemoRows(
+            observations=self._to_torch_obs(pad_rows(rows, int(lengths.max()))),
+            lengths=self.to_torch(lengths).long(),
+            loss_start=self.to_torch(np.array(loss_start)).long(),
+            init_state=init_state,
+            prefix_grad_segments=self.prefix_grad_segments,
+        )
+        n = len(t_idx)
+        return MemoRolloutBufferSamples(
+            observations=memo_rows.observations,
+            actions=self.to_torch(self.actions[t_idx, e_idx].astype(np.float32)),
+            old_values=self.to_torch(self.values[t_idx, e_idx]),
+            old_log_prob=self.to_torch(self.log_probs[t_idx, e_idx]),
+            advantages=self.to_torch(self.advantages[t_idx, e_idx]),
+            returns=self.to_torch(self.returns[t_idx, e_idx]),
+            lstm_states=memo_rows,
+            episode_starts=th.zeros(n, device=self.device),
+            mask=th.ones(n, device=self.device),
+        )
+
+    def _to_torch_obs(self, obs: ObsArray):
+        return self.to_torch(obs)
+
+
+class DictMemoRolloutBuffer(DictRolloutBuffer, MemoRolloutBuffer):
+    """
+    :class:`MemoRolloutBuffer` for Dict observations.
+
+    :param buffer_size: Steps per env per rollout (``n_steps``).
+    :param observation_space: Observation space.
+    :param action_space: Action space.
+    :param device: Device of the sampled tensors.
+    :param gae_lambda: GAE lambda.
+    :param gamma: Discount factor.
+    :param n_envs: Number of envs.
+    :param history: The trial history.
+    :param chunk_len: Longest run of loss steps in one row.
+    :param prefix: See :class:`MemoRolloutBuffer`.
+    :param prefix_grad_segments: See :class:`MemoRolloutBuffer`.
+    """
+
+    def __init__(
+        self,
+        buffer_size: int,
+        observation_space: spaces.Dict,
+        action_space: spaces.Space,
+        device: th.device | str = "auto",
+        gae_lambda: float = 1,
+        gamma: float = 0.99,
+        n_envs: int = 1,
+        history: DictTrialHistory | None = None,
+        chunk_len: int | None = None,
+        prefix: str = "grad",
+        prefix_grad_segments: int | None = None,
+    ) -> None:
+        DictRolloutBuffer.__init__(self, buffer_size, observation_space, action_space, device, gae_lambda, gamma, n_envs)
+        self.fresh_states = None
+        self._setup_rows(observation_space, n_envs, history, chunk_len, prefix, prefix_grad_segments)
+
+    def reset(self) -> None:
+        DictRolloutBuffer.reset(self)
+        self.chunk_states = {}
+
+    def get(self, batch_size: int | None = None) -> Generator[MemoRolloutBufferSamples, None, None]:
+        return MemoRolloutBuffer.get(self, batch_size)
+
+    def _get_samples(self, group: list[TrainingChunk]) -> MemoRolloutBufferSamples:  # type: ignore[override]
+        return MemoRolloutBuffer._get_samples(self, group)
+
+    def _to_torch_obs(self, obs: dict[str, np.ndarray]) -> dict[str, th.Tensor]:
+        return {key: self.to_torch(value) for key, value in obs.items()}
+
+
+# ---------------------------------------------------------------------- helpers over array-or-dict observations
+def _take(obs: ObsArray, steps: slice, env: int) -> ObsArray:
+    if isinstance(obs, dict):
+        return {key: value[steps, env] for key, value in obs.items()}
+    return obs[steps, env]
+
+
+def _concat(a: ObsArray, b: ObsArray) -> ObsArray:
+    if isinstance(a, dict):
+        return {key: np.concatenate([a[key], b[key]]) for key in a}
+    return np.concatenate([a, b])
+
+
+def _length(obs: ObsArray) -> int:
+    return len(next(iter(obs.values()))) if isinstance(obs, dict) else len(obs)
+
+
+def pad_rows(rows: tuple[ObsArray, ...], width: int) -> ObsArray:
+    """Stack rows of different lengths into ``(R, width, ...)``, zero padded at the end."""
+    if isinstance(rows[0], dict):
+        return {key: pad_rows(tuple(r[key] for r in rows), width) for key in rows[0]}
+    out = np.zeros((len(rows), width, *rows[0].shape[1:]), dtype=rows[0].dtype)
+    for i, r in enumerate(rows):
+        out[i, : len(r)] = r
+    return out

@@ -1,0 +1,374 @@
+"""
+``MemoActorCriticPolicy``: SB3's actor-critic with a Memo transformer memory as its trunk.
+
+Per step: features extractor -> ``Linear(features_dim, d_model)`` -> memory core -> ``MlpExtractor``
+-> action and value heads. The recurrent signatures of sb3-contrib are mirrored; all state
+handling lives in the memory core, behind ``step`` (acting) and ``forward_trials`` (training).
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+import torch as th
+from gymnasium import spaces
+from stable_baselines3.common.distributions import Distribution
+from stable_baselines3.common.policies import ActorCriticPolicy
+from stable_baselines3.common.torch_layers import (
+    BaseFeaturesExtractor,
+    CombinedExtractor,
+    FlattenExtractor,
+    MlpExtractor,
+    NatureCNN,
+)
+from stable_baselines3.common.type_aliases import PyTorchObs, Schedule
+from torch import nn
+
+from sb3_memo.common.type_aliases import MemoRows, MemoStates
+from sb3_memo.memory import MemoConfig, MemoTransformer
+
+
+def make_memory_config(memory_kwargs: dict[str, Any] | MemoConfig | None) -> MemoConfig:
+    """
+    Build a validated :class:`MemoConfig` from ``policy_kwargs["memory_kwargs"]``.
+
+    :param memory_kwargs: A config, a dict of its fields (``{"preset": "paper", ...}`` starts from the
+        paper's preset), or ``None`` for the defaults.
+    :return: The config.
+    """
+    if isinstance(memory_kwargs, MemoConfig):
+        return memory_kwargs
+    kwargs = dict(memory_kwargs or {})
+    preset = kwargs.pop("preset", None)
+    unknown = set(kwargs) - set(MemoConfig.__dataclass_fields__)
+    if unknown:
+        raise ValueError(
+            f"Unknown memory_kwargs {sorted(unknown)}: valid keys are {sorted(MemoConfig.__dataclass_fields__)} and 'preset'."
+        )
+    if preset is None:
+        return MemoConfig(**kwargs)
+    if preset != "paper":
+        raise ValueError(f"Unknown memory preset {preset!r}: the only preset is 'paper'.")
+    return MemoConfig.paper(**kwargs)
+
+
+class MemoActorCriticPolicy(ActorCriticPolicy):
+    """
+    Actor-critic policy whose trunk is a Memo memory core.
+
+    :param observation_space: Observation space.
+    :param action_space: Action space.
+    :param lr_schedule: Learning rate schedule.
+    :param net_arch: The MLP after the memory, for policy and value (see SB3's ``ActorCriticPolicy``).
+    :param activation_fn: Activation of that MLP.
+    :param ortho_init: Orthogonal initialisation of the extractor, MLP and heads (the memory keeps its own init).
+    :param use_sde: Generalised State-Dependent Exploration.
+    :param log_std_init: Initial log standard deviation.
+    :param full_std: gSDE: use a ``(n_features x n_actions)`` std matrix.
+    :param use_expln: gSDE: use ``expln`` instead of ``exp`` for positive std.
+    :param squash_output: Squash Box actions with tanh (gSDE only).
+    :param features_extractor_class: Per-step features extractor.
+    :param features_extractor_kwargs: Its keyword arguments.
+    :param share_features_extractor: One extractor for actor and critic; ``False`` needs ``shared_memory=False``.
+    :param normalize_images: Divide image observations by 255.
+    :param optimizer_class: Optimizer.
+    :param optimizer_kwargs: Its keyword arguments, excluding the learning rate.
+    :param memory_kwargs: The memory config (:class:`~sb3_memo.memory.MemoConfig` or a dict of its fields):
+        variant, sizes, ``l_seg``, ``l_sum``, segment randomisation, dropout, windows.
+    :param shared_memory: Actor and critic share the memory trunk (not detached: the value loss trains it too).
+        ``False`` gives the critic its own memory core of the same config.
+    """
+
+    def __init__(
+        self,
+        observation_space: spaces.Space,
+        action_space: spaces.Space,
+        lr_schedule: Schedule,
+        net_arch: list[int] | dict[str, list[int]] | None = None,
+        activation_fn: type[nn.Module] = nn.Tanh,
+        ortho_init: bool = True,
+        use_sde: bool = False,
+        log_std_init: float = 0.0,
+        full_std: bool = True,
+        use_expln: bool = False,
+        squash_output: bool = False,
+        features_extractor_class: type[BaseFeaturesExtractor] = FlattenExtractor,
+        features_extractor_kwargs: dict[str, Any] | None = None,
+        share_features_extractor: bool = True,
+        normalize_images: bool = True,
+        optimizer_class: type[th.optim.Optimizer] = th.optim.Adam,
+        optimizer_kwargs: dict[str, Any] | None = None,
+        memory_kwargs: dict[str, Any] | MemoConfig | None = None,
+        shared_memory: bool = True,
+    ) -> None:
+        self.memory_config = make_memory_config(memory_kwargs)
+        if not share_features_extractor and shared_memory:
+            raise ValueError(
+                "share_features_extractor=False gives the critic its own features, so it needs its own memory: "
+                "also pass shared_memory=False."
+            )
+        self.shared_memory = shared_memory
+        super().__init__(
+            observation_space,
+            action_space,
+            lr_schedule,
+            net_arch,
+            activation_fn,
+            ortho_init,
+            use_sde,
+            log_std_init,
+            full_std,
+            use_expln,
+            squash_output,
+            features_extractor_class,
+            features_extractor_kwargs,
+            share_features_extractor,
+            normalize_images,
+            optimizer_class,
+            optimizer_kwargs,
+        )
+        # MultiDiscrete observations give a numpy int here, which nn.Linear rejects.
+        self.features_dim = int(self.features_dim)
+        d_model = self.memory_config.d_model
+        self.memory_in = nn.Linear(self.features_dim, d_model)
+        self.memory = MemoTransformer(self.memory_config)
+        self.critic_memory_in = None if shared_memory else nn.Linear(self.features_dim, d_model)
+        self.critic_memory = None if shared_memory else MemoTransformer(self.memory_config)
+        # The optimizer made by ActorCriticPolicy._build does not know the memory parameters yet.
+        self.optimizer = self.optimizer_class(self.parameters(), lr=lr_schedule(1), **self.optimizer_kwargs)
+
+    def _build_mlp_extractor(self) -> None:
+        self.mlp_extractor = MlpExtractor(
+            self.memory_config.d_model, net_arch=self.net_arch, activation_fn=self.activation_fn, device=self.device
+        )
+
+    def _get_constructor_parameters(self) -> dict[str, Any]:
+        data = super()._get_constructor_parameters()
+        data.update(memory_kwargs=dict(vars(self.memory_config)), shared_memory=self.shared_memory)
+        return data
+
+    # ------------------------------------------------------------------ acting path
+    def initial_state(self, n_envs: int, max_steps: int | None = None) -> MemoStates:
+        """
+        Empty memory for ``n_envs`` envs.
+
+        :param n_envs: Number of envs.
+        :param max_steps: Expected longest trial, to size the caches once.
+        :return: The state.
+        """
+        vf = None if self.critic_memory is None else self.critic_memory.initial_state(n_envs, self.device, max_steps)
+        return MemoStates(self.memory.initial_state(n_envs, self.device, max_steps), vf)
+
+    def _step_latents(
+        self, obs: PyTorchObs, state: MemoStates, episode_starts: th.Tensor, actor: bool = True, critic: bool = True
+    ) -> tuple[th.Tensor | None, th.Tensor | None]:
+        """One cached memory step; updates ``state`` in place. Returns the actor and critic latents."""
+        episode_starts = th.as_tensor(episode_starts, device=self.device).bool().reshape(-1)
+        trunk = self.memory.step(
+            self.memory_in(self.extract_features(obs, self.pi_features_extractor)), state.pi, episode_starts
+        )
+        trunk_vf = trunk
+        if self.critic_memory is not None and critic:
+            x_vf = self.critic_memory_in(self.extract_features(obs, self.vf_features_extractor))
+            trunk_vf = self.critic_memory.step(x_vf, state.vf, episode_starts)
+        latent_pi = self.mlp_extractor.forward_actor(trunk) if actor else None
+        latent_vf = self.mlp_extractor.forward_critic(trunk_vf) if critic else None
+        return latent_pi, latent_vf
+
+    def forward(
+        self, obs: PyTorchObs, state: MemoStates, episode_starts: th.Tensor, deterministic: bool = False
+    ) -> tuple[th.Tensor, th.Tensor, th.Tensor, MemoStates]:
+        """
+        Act for every env (advances ``state`` in place).
+
+        :param obs: Observations, batched over envs.
+        :param state: The envs' memory.
+        :param episode_starts: ``(n_envs,)``: the observation starts a trial (memory is reset first).
+        :param deterministic: Take the distribution's mode.
+        :return: Actions, values, log-probabilities and the state.
+        """
+        latent_pi, latent_vf = self._step_latents(obs, state, episode_starts)
+        distribution = self._get_action_dist_from_latent(latent_pi)
+        actions = distribution.get_actions(deterministic=deterministic)
+        log_prob = distribution.log_prob(actions)
+        actions = actions.reshape((-1, *self.action_space.shape))
+        return actions, self.value_net(latent_vf), log_prob, state
+
+    def get_distribution(
+        self, obs: PyTorchObs, state: MemoStates, episode_starts: th.Tensor
+    ) -> tuple[Distribution, MemoStates]:
+        """
+        The action distribution for every env (advances ``state`` in place).
+
+        :param obs: Observations.
+        :param state: The envs' memory.
+        :param episode_starts: Trial starts.
+        :return: The distribution and the state.
+        """
+        latent_pi, _ = self._step_latents(obs, state, episode_starts, critic=False)
+        return self._get_action_dist_from_latent(latent_pi), state
+
+    def predict_values(self, obs: PyTorchObs, state: MemoStates, episode_starts: th.Tensor) -> th.Tensor:
+        """
+        Values for every env (advances ``state`` in place: pass a copy to peek, e.g. ``state.select(...)``).
+
+        :param obs: Observations.
+        :param state: The envs' memory.
+        :param episode_starts: Trial starts.
+        :return: ``(n_envs, 1)`` values.
+        """
+        _, latent_vf = self._step_latents(obs, state, episode_starts, actor=False)
+        return self.value_net(latent_vf)
+
+    def _predict(
+        self, observation: PyTorchObs, state: MemoStates, episode_start: th.Tensor, deterministic: bool = False
+    ) -> tuple[th.Tensor, MemoStates]:
+        distribution, state = self.get_distribution(observation, state, episode_start)
+        return distribution.get_actions(deterministic=deterministic), state
+
+    def predict(
+        self,
+        observation: np.ndarray | dict[str, np.ndarray],
+        state: MemoStates | None = None,
+        episode_start: np.ndarray | None = None,
+        deterministic: bool = False,
+    ) -> tuple[np.ndarray, MemoStates]:
+        """
+        Actions for observations, threading the memory as an opaque state.
+
+        Works unchanged with ``evaluate_policy``, ``EvalCallback`` and the zoo's ``enjoy``: start with
+        ``state=None``, pass back what is returned, and set ``episode_start`` to the previous ``dones``.
+        The state is updated in place and returned (copy it with ``state.clone()`` to branch).
+
+        :param observation: A batch of observations, or a single one (treated as a batch of one).
+        :param state: The memory returned by the previous call, or ``None`` to start.
+        :param episode_start: ``(n_envs,)``: the observation starts a trial; defaults to all ``False``.
+        :param deterministic: Take the distribution's mode.
+        :return: The actions and the state.
+        """
+        self.set_training_mode(False)
+        if isinstance(observation, tuple) and len(observation) == 2 and isinstance(observation[1], dict):
+            raise ValueError(
+                "predict() got a tuple (obs, info): you are mixing the Gym API with the SB3 VecEnv API; pass obs only."
+            )
+        obs_tensor, vectorized_env = self.obs_to_tensor(observation)
+        first = next(iter(obs_tensor.values())) if isinstance(obs_tensor, dict) else obs_tensor
+        n_envs = first.shape[0]
+        if state is None:
+            state = self.initial_state(n_envs)
+        elif not isinstance(state, MemoStates):
+            raise ValueError(
+                f"state must be the MemoStates returned by a previous predict() call (or None), got {type(state)}."
+            )
+        elif state.pi.batch_size != n_envs:
+            raise ValueError(
+                f"state holds {state.pi.batch_size} envs but the observation batch has {n_envs}; pass state=None."
+            )
+        if episode_start is None:
+            episode_start = np.zeros(n_envs, dtype=bool)
+        episode_start = th.as_tensor(np.asarray(episode_start), device=self.device).bool().reshape(-1)
+        with th.no_grad():
+            actions, state = self._predict(obs_tensor, state, episode_start, deterministic=deterministic)
+        actions = actions.cpu().numpy().reshape((-1, *self.action_space.shape))
+        if isinstance(self.action_space, spaces.Box):
+            if self.squash_output:
+                actions = self.unscale_action(actions)
+            else:
+                actions = np.clip(actions, self.action_space.low, self.action_space.high)
+        if not vectorized_env:
+            actions = actions.squeeze(axis=0)
+        return actions, state
+
+    # ------------------------------------------------------------------ training and refresh path
+    def _memory_paths(self) -> list[tuple[MemoTransformer, nn.Linear, BaseFeaturesExtractor]]:
+        """The trunk's cores with their input layers and extractors: actor (or shared) first, then critic."""
+        paths = [(self.memory, self.memory_in, self.pi_features_extractor)]
+        if self.critic_memory is not None:
+            paths.append((self.critic_memory, self.critic_memory_in, self.vf_features_extractor))
+        return paths
+
+    def _row_tokens(self, obs: PyTorchObs, memory_in: nn.Linear, extractor: BaseFeaturesExtractor) -> th.Tensor:
+        """``(R, T, *obs)`` row observations to ``(R, T, d_model)`` memory input tokens."""
+        first = next(iter(obs.values())) if isinstance(obs, dict) else obs
+        R, T = first.shape[:2]
+        if isinstance(obs, dict):
+            flat = {key: value.reshape(R * T, *value.shape[2:]) for key, value in obs.items()}
+        else:
+            flat = obs.reshape(R * T, *obs.shape[2:])
+        return memory_in(self.extract_features(flat, extractor)).reshape(R, T, -1)
+
+    @staticmethod
+    def _trunk_rows(core: MemoTransformer, x: th.Tensor, rows: MemoRows, init_state) -> th.Tensor:
+        """Re-run rows of tokens through ``core``; return the outputs at the loss steps, ``(N, d_model)``."""
+        R, T, _ = x.shape
+        s = core.draw_segment_length()
+        k = rows.prefix_grad_segments
+        grad_start = th.zeros_like(rows.lengths)
+        if init_state is None and k is not None:
+            # k = 0: the whole prefix under no_grad; k > 0: from the segment boundary k segments before the loss steps.
+            grad_start = rows.loss_start.clone() if k == 0 else th.clamp(rows.loss_start // s - k, min=0) * s
+        if int(grad_start.max()) == 0:
+            y, _ = core.forward_trials(x, rows.lengths, state=init_state, segment_length=s)
+            t = th.arange(T, device=x.device)
+            return y[(t >= rows.loss_start[:, None]) & (t < rows.lengths[:, None])]
+        with th.no_grad():
+            _, prefix_state = core.forward_trials(x.detach(), grad_start, segment_length=s, return_state=True)
+        rest = rows.lengths - grad_start
+        width = int(rest.max())
+        t = th.arange(width, device=x.device)
+        src = th.clamp(grad_start[:, None] + t, max=T - 1)
+        x_rest = x.gather(1, src[..., None].expand(R, width, x.shape[-1]))
+        y, _ = core.forward_trials(x_rest, rest, state=prefix_state, segment_length=s, state_segment_length=s)
+        return y[(t >= (rows.loss_start - grad_start)[:, None]) & (t < rest[:, None])]
+
+    def evaluate_actions(
+        self, obs: PyTorchObs, actions: th.Tensor, lstm_states: MemoRows, episode_starts: th.Tensor | None = None
+    ) -> tuple[th.Tensor, th.Tensor, th.Tensor | None]:
+        """
+        Values, log-probabilities and entropy at the loss steps of training rows (the PPO update path).
+
+        :param obs: Unused (the observations come with the rows); kept for RecurrentPPO's signature.
+        :param actions: Actions of the loss steps, row by row.
+        :param lstm_states: The :class:`~sb3_memo.common.type_aliases.MemoRows` of the minibatch.
+        :param episode_starts: Unused (rows start at their trial's first step or at their ``init_state``).
+        :return: Values ``(N, 1)``, log-probabilities ``(N,)`` and entropy ``(N,)``.
+        """
+        rows = lstm_states
+        trunks = []
+        for i, (core, memory_in, extractor) in enumerate(self._memory_paths()):
+            init = None if rows.init_state is None else rows.init_state[i]
+            trunks.append(self._trunk_rows(core, self._row_tokens(rows.observations, memory_in, extractor), rows, init))
+        latent_pi, latent_vf = self.mlp_extractor.forward_actor(trunks[0]), self.mlp_extractor.forward_critic(trunks[-1])
+        distribution = self._get_action_dist_from_latent(latent_pi)
+        return self.value_net(latent_vf), distribution.log_prob(actions), distribution.entropy()
+
+    @th.no_grad()
+    def states_from_rows(self, obs: PyTorchObs, lengths: th.Tensor) -> MemoStates:
+        """
+        Acting states rebuilt from whole trials (the refresh): fixed ``l_seg``, as when acting.
+
+        :param obs: ``(R, T, *obs)`` observations of each row's trial from its first step.
+        :param lengths: ``(R,)`` valid steps per row.
+        :return: The states after each row's last step.
+        """
+        self.set_training_mode(False)
+        states = []
+        for core, memory_in, extractor in self._memory_paths():
+            x = self._row_tokens(obs, memory_in, extractor)
+            states.append(core.forward_trials(x, lengths, segment_length=core.config.l_seg, return_state=True)[1])
+        return MemoStates(states[0], states[1] if len(states) > 1 else None)
+
+
+class MemoActorCriticCnnPolicy(MemoActorCriticPolicy):
+    """:class:`MemoActorCriticPolicy` with SB3's ``NatureCNN`` per-step extractor, for image observations."""
+
+    def __init__(self, *args, features_extractor_class: type[BaseFeaturesExtractor] = NatureCNN, **kwargs) -> None:
+        super().__init__(*args, features_extractor_class=features_extractor_class, **kwargs)
+
+
+class MultiInputMemoActorCriticPolicy(MemoActorCriticPolicy):
+    """:class:`MemoActorCriticPolicy` with SB3's ``CombinedExtractor``, for Dict observations."""
+
+    def __init__(self, *args, features_extractor_class: type[BaseFeaturesExtractor] = CombinedExtractor, **kwargs) -> None:
+        super().__init__(*args, features_extractor_class=features_extractor_class, **kwargs)

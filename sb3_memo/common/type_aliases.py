@@ -1,0 +1,86 @@
+"""Containers passed between MemoPPO's rollout buffer, its policy and the memory core."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import NamedTuple
+
+import torch as th
+
+from sb3_memo.memory import MemoState
+
+TensorObs = th.Tensor | dict[str, th.Tensor]
+
+
+class MemoStates(NamedTuple):
+    """
+    Acting state of a :class:`~sb3_memo.common.policies.MemoActorCriticPolicy` (RecurrentPPO's ``RNNStates`` shape).
+
+    :param pi: State of the shared (or actor) memory core.
+    :param vf: State of the critic's own core, or ``None`` when the trunk is shared.
+    """
+
+    pi: MemoState
+    vf: MemoState | None
+
+    def select(self, indices) -> MemoStates:
+        return MemoStates(self.pi.select(indices), None if self.vf is None else self.vf.select(indices))
+
+    def reset(self, mask: th.Tensor) -> None:
+        for s in self:
+            if s is not None:
+                s.reset(mask)
+
+    def clone(self) -> MemoStates:
+        return MemoStates(self.pi.clone(), None if self.vf is None else self.vf.clone())
+
+    def assign(self, indices, other: MemoStates) -> None:
+        self.pi.assign(indices, other.pi)
+        if self.vf is not None and other.vf is not None:
+            self.vf.assign(indices, other.vf)
+
+
+@dataclass
+class MemoRows:
+    """
+    One training minibatch as rows of trial pieces: what the policy re-runs through the memory.
+
+    Row ``r`` holds ``lengths[r]`` observations. Its loss steps are ``[loss_start[r], lengths[r])``;
+    the steps before are its history prefix (from the trial's first step, or after ``init_state``).
+
+    :param observations: ``(R, T, *obs_shape)`` row observations (a dict of them for Dict spaces), zero padded.
+    :param lengths: ``(R,)`` valid steps per row.
+    :param loss_start: ``(R,)`` first loss step of each row.
+    :param init_state: States the rows continue from (``"state"`` prefix), or ``None`` (rows start at their trial).
+    :param prefix_grad_segments: ``None``: gradients through the whole prefix; ``0``: the prefix runs under
+        ``no_grad``; ``k``: gradients through the last ``k`` segments before the loss steps.
+    """
+
+    observations: TensorObs
+    lengths: th.Tensor
+    loss_start: th.Tensor
+    init_state: MemoStates | None = None
+    prefix_grad_segments: int | None = None
+
+    @property
+    def n_loss_steps(self) -> int:
+        return int((self.lengths - self.loss_start).sum())
+
+
+class MemoRolloutBufferSamples(NamedTuple):
+    """
+    A minibatch in the layout ``RecurrentPPO.train`` reads, so that its PPO loss is reused unchanged.
+
+    Every flat field lists the loss steps row by row, in time order; ``lstm_states`` carries the
+    rows themselves and ``mask`` is all ones (there is no padding among loss steps).
+    """
+
+    observations: TensorObs
+    actions: th.Tensor
+    old_values: th.Tensor
+    old_log_prob: th.Tensor
+    advantages: th.Tensor
+    returns: th.Tensor
+    lstm_states: MemoRows
+    episode_starts: th.Tensor
+    mask: th.Tensor

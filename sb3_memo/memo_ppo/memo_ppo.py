@@ -1,0 +1,413 @@
+"""
+MemoPPO: PPO with a Memo transformer memory, a drop-in next to sb3-contrib's ``RecurrentPPO``.
+
+One iteration, top to bottom:
+
+1. ``collect_rollouts``: every env acts through the cached ``step`` of the memory core. Trials are
+   ragged; the memory of env ``i`` resets when ``episode_start[i]`` (SB3's episode boundary, a trial
+   boundary under ``TrialWrapper``). Only observations and PPO's usual arrays are stored per step.
+2. ``train``: RecurrentPPO's PPO loss, unchanged, over minibatches of per-env trial pieces that the
+   policy re-runs through ``forward_trials`` with their history prefix (see ``train_prefix``).
+3. The trial history takes the rollout, and ongoing trials are re-encoded from it with the new
+   weights (the refresh), so the next rollout acts on a cache consistent with the weights.
+"""
+
+from __future__ import annotations
+
+import time
+import warnings
+from typing import Any, ClassVar, TypeVar
+
+import numpy as np
+import torch as th
+from gymnasium import spaces
+from sb3_contrib import RecurrentPPO
+from stable_baselines3.common.buffers import RolloutBuffer
+from stable_baselines3.common.callbacks import BaseCallback
+from stable_baselines3.common.policies import BasePolicy
+from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedule
+from stable_baselines3.common.utils import FloatSchedule, obs_as_tensor
+from stable_baselines3.common.vec_env import VecEnv
+
+from sb3_memo.common.buffers import PREFIX_MODES, DictMemoRolloutBuffer, MemoRolloutBuffer, make_trial_history, pad_rows
+from sb3_memo.common.policies import MemoActorCriticPolicy
+from sb3_memo.common.type_aliases import MemoStates
+from sb3_memo.memo_ppo.policies import CnnMemoPolicy, MemoPolicy, MlpMemoPolicy, MultiInputMemoPolicy
+
+SelfMemoPPO = TypeVar("SelfMemoPPO", bound="MemoPPO")
+
+SUPPORTED_OBSERVATION_SPACES = (spaces.Box, spaces.Discrete, spaces.MultiDiscrete, spaces.MultiBinary, spaces.Dict)
+SUPPORTED_ACTION_SPACES = (spaces.Box, spaces.Discrete, spaces.MultiDiscrete, spaces.MultiBinary)
+
+
+class MemoPPO(RecurrentPPO):
+    """
+    Proximal Policy Optimization with a Memo transformer memory.
+
+    Same arguments as ``RecurrentPPO``; the memory config lives in ``policy_kwargs["memory_kwargs"]``
+    (see :class:`~sb3_memo.memory.MemoConfig`), and these options control how training uses history:
+
+    :param policy: The policy model to use (``MemoPolicy``, ``MlpPolicy``, ``CnnPolicy``, ``MultiInputPolicy``, ...).
+    :param env: The environment to learn from (if registered in Gym, can be str).
+    :param learning_rate: The learning rate, a constant or a schedule of the remaining progress.
+    :param n_steps: Steps per env per rollout.
+    :param batch_size: Minibatch size, counted in loss transitions.
+    :param n_epochs: Epochs over the rollout per update.
+    :param gamma: Discount factor.
+    :param gae_lambda: GAE lambda.
+    :param clip_range: PPO clipping parameter (constant or schedule).
+    :param clip_range_vf: Clipping of the value function (``None``: no clipping).
+    :param normalize_advantage: Normalise the advantage.
+    :param ent_coef: Entropy coefficient.
+    :param vf_coef: Value function coefficient.
+    :param max_grad_norm: Gradient clipping norm.
+    :param use_sde: Generalised State-Dependent Exploration.
+    :param sde_sample_freq: gSDE noise resampling frequency (-1: once per rollout).
+    :param target_kl: KL limit between updates (early stop), ``None`` for none.
+    :param stats_window_size: Window for the rollout logging averages.
+    :param tensorboard_log: TensorBoard log directory (``None``: no logging).
+    :param policy_kwargs: Policy arguments, including ``memory_kwargs`` and ``shared_memory``.
+    :param verbose: 0 no output, 1 info, 2 debug.
+    :param seed: Seed for the pseudo random generators.
+    :param device: Device (cpu, cuda, ...).
+    :param train_prefix: How a training row uses the part of its trial before its loss steps:
+        ``"grad"`` re-runs it with gradients through every summary (the paper's recipe); ``"no_grad"``
+        re-runs it under ``no_grad``; ``"state"`` starts the row from the acting state stored at the row's
+        start (the refreshed rollout-start state, or a later one: a constant prefix, cheapest, like
+        RecurrentPPO's stored states; rows then start mid-segment).
+    :param prefix_grad_segments: With ``train_prefix="grad"``, keep gradients only through the last ``k``
+        segments before the loss steps (the rest of the prefix runs under ``no_grad``); ``None``: all.
+    :param max_history: Most steps of trial history kept per env (``None``: unbounded); truncation is
+        logged under ``memory/history_truncated_steps``.
+    :param refresh: Re-encode ongoing trials from their history after each update (turn off only to
+        measure its value: acting then uses a cache computed with older weights).
+    :param _init_setup_model: Whether or not to build the network at the creation of the instance.
+    """
+
+    policy_aliases: ClassVar[dict[str, type[BasePolicy]]] = {
+        "MemoPolicy": MemoPolicy,
+        "MlpMemoPolicy": MlpMemoPolicy,
+        "CnnMemoPolicy": CnnMemoPolicy,
+        "MultiInputMemoPolicy": MultiInputMemoPolicy,
+        "MlpPolicy": MlpMemoPolicy,
+        "CnnPolicy": CnnMemoPolicy,
+        "MultiInputPolicy": MultiInputMemoPolicy,
+    }
+    policy: MemoActorCriticPolicy
+
+    def __init__(
+        self,
+        policy: str | type[MemoActorCriticPolicy],
+        env: GymEnv | str,
+        learning_rate: float | Schedule = 3e-4,
+        n_steps: int = 128,
+        batch_size: int | None = 128,
+        n_epochs: int = 10,
+        gamma: float = 0.99,
+        gae_lambda: float = 0.95,
+        clip_range: float | Schedule = 0.2,
+        clip_range_vf: float | Schedule | None = None,
+        normalize_advantage: bool = True,
+        ent_coef: float = 0.0,
+        vf_coef: float = 0.5,
+        max_grad_norm: float = 0.5,
+        use_sde: bool = False,
+        sde_sample_freq: int = -1,
+        target_kl: float | None = None,
+        stats_window_size: int = 100,
+        tensorboard_log: str | None = None,
+        policy_kwargs: dict[str, Any] | None = None,
+        verbose: int = 0,
+        seed: int | None = None,
+        device: th.device | str = "auto",
+        train_prefix: str = "grad",
+        prefix_grad_segments: int | None = None,
+        max_history: int | None = None,
+        refresh: bool = True,
+        _init_setup_model: bool = True,
+    ) -> None:
+        if train_prefix not in PREFIX_MODES:
+            raise ValueError(f"Unknown train_prefix {train_prefix!r}: use one of {PREFIX_MODES}.")
+        if prefix_grad_segments is not None and (prefix_grad_segments < 0 or train_prefix != "grad"):
+            raise ValueError("prefix_grad_segments needs train_prefix='grad' and a value >= 0 (or None for all segments).")
+        if n_steps < 1:
+            raise ValueError(f"n_steps must be >= 1, got {n_steps}.")
+        self.train_prefix, self.prefix_grad_segments = train_prefix, prefix_grad_segments
+        self.max_history, self.refresh = max_history, refresh
+        super().__init__(
+            policy,
+            env,
+            learning_rate=learning_rate,
+            n_steps=n_steps,
+            batch_size=batch_size,
+            n_epochs=n_epochs,
+            gamma=gamma,
+            gae_lambda=gae_lambda,
+            clip_range=clip_range,
+            clip_range_vf=clip_range_vf,
+            normalize_advantage=normalize_advantage,
+            ent_coef=ent_coef,
+            vf_coef=vf_coef,
+            max_grad_norm=max_grad_norm,
+            use_sde=use_sde,
+            sde_sample_freq=sde_sample_freq,
+            target_kl=target_kl,
+            stats_window_size=stats_window_size,
+            tensorboard_log=tensorboard_log,
+            policy_kwargs=policy_kwargs,
+            verbose=verbose,
+            seed=seed,
+            device=device,
+            _init_setup_model=False,
+        )
+        if _init_setup_model:
+            self._setup_model()
+
+    # ------------------------------------------------------------------ setup
+    @staticmethod
+    def check_spaces(observation_space: spaces.Space, action_space: spaces.Space) -> None:
+        """
+        Raise a ``ValueError`` naming the fix for a space MemoPPO cannot handle.
+
+        :param observation_space: The env's observation space.
+        :param action_space: The env's action space.
+        """
+        if not isinstance(observation_space, SUPPORTED_OBSERVATION_SPACES):
+            raise ValueError(
+                f"MemoPPO does not support {type(observation_space).__name__} observations: use one of "
+                f"{[s.__name__ for s in SUPPORTED_OBSERVATION_SPACES]} (e.g. flatten the space with a wrapper)."
+            )
+        if isinstance(observation_space, spaces.Dict):
+            for key, sub in observation_space.spaces.items():
+                if not isinstance(sub, SUPPORTED_OBSERVATION_SPACES[:-1]):
+                    raise ValueError(
+                        f"Dict observation key {key!r} has an unsupported {type(sub).__name__} space: "
+                        "flatten it or split it into Box/Discrete/MultiDiscrete/MultiBinary keys."
+                    )
+        if not isinstance(action_space, SUPPORTED_ACTION_SPACES):
+            raise ValueError(
+                f"MemoPPO does not support {type(action_space).__name__} actions: use one of "
+                f"{[s.__name__ for s in SUPPORTED_ACTION_SPACES]}."
+            )
+
+    @staticmethod
+    def _wrap_env(env: GymEnv, verbose: int = 0, monitor_wrapper: bool = True) -> VecEnv:
+        # Checked here, before BaseAlgorithm's assertion, so users get a ValueError naming the fix.
+        env = RecurrentPPO._wrap_env(env, verbose, monitor_wrapper)
+        MemoPPO.check_spaces(env.observation_space, env.action_space)
+        return env
+
+    def _setup_model(self) -> None:
+        self.check_spaces(self.observation_space, self.action_space)
+        self._setup_lr_schedule()
+        self.set_random_seed(self.seed)
+        total = self.n_steps * self.n_envs
+        if self.batch_size is None:
+            self.batch_size = total
+        if self.batch_size < 1 or self.batch_size > total:
+            raise ValueError(
+                f"batch_size={self.batch_size} cannot be met: a rollout has n_steps * n_envs = {total} transitions; "
+                f"use 1 <= batch_size <= {total}."
+            )
+        self.policy = self.policy_class(
+            self.observation_space, self.action_space, self.lr_schedule, use_sde=self.use_sde, **self.policy_kwargs
+        )
+        self.policy = self.policy.to(self.device)
+        if not isinstance(self.policy, MemoActorCriticPolicy):
+            raise ValueError("MemoPPO needs a MemoActorCriticPolicy (e.g. 'MemoPolicy', 'MlpPolicy', 'CnnPolicy').")
+        cfg = self.policy.memory_config
+        chunk_len = min(self.n_steps, self.batch_size)
+        self._warn_about_gradients(cfg.uses_summaries, cfg.l_seg, chunk_len)
+
+        self.trial_history = make_trial_history(self.observation_space, self.n_envs, self.max_history)
+        buffer_cls = DictMemoRolloutBuffer if isinstance(self.observation_space, spaces.Dict) else MemoRolloutBuffer
+        self.rollout_buffer = buffer_cls(
+            self.n_steps,
+            self.observation_space,
+            self.action_space,
+            self.device,
+            gamma=self.gamma,
+            gae_lambda=self.gae_lambda,
+            n_envs=self.n_envs,
+            history=self.trial_history,
+            chunk_len=chunk_len,
+            prefix=self.train_prefix,
+            prefix_grad_segments=self.prefix_grad_segments,
+        )
+        self.rollout_buffer.fresh_states = self.policy.initial_state
+        self._last_lstm_states = self.policy.initial_state(self.n_envs)
+
+        self.clip_range = FloatSchedule(self.clip_range)
+        if self.clip_range_vf is not None:
+            if isinstance(self.clip_range_vf, (float, int)):
+                assert self.clip_range_vf > 0, "`clip_range_vf` must be positive, pass `None` to deactivate vf clipping"
+            self.clip_range_vf = FloatSchedule(self.clip_range_vf)
+
+    def _warn_about_gradients(self, uses_summaries: bool, l_seg: int, chunk_len: int) -> None:
+        if not uses_summaries:
+            return
+        constant_prefix = self.train_prefix in ("no_grad", "state") or self.prefix_grad_segments == 0
+        if constant_prefix and chunk_len < 2 * l_seg:
+            warnings.warn(
+                f"With train_prefix={self.train_prefix!r}, a training row holds at most {chunk_len} loss steps "
+                f"(min(n_steps, batch_size)) but a summary is written every l_seg={l_seg} steps: the summary writer "
+                f"gets gradients only when a row writes and then reads a summary. Use n_steps and batch_size >= "
+                f"{2 * l_seg}, or train_prefix='grad'.",
+                stacklevel=3,
+            )
+
+    # ------------------------------------------------------------------ 1. rollout
+    def collect_rollouts(
+        self,
+        env: VecEnv,
+        callback: BaseCallback,
+        rollout_buffer: RolloutBuffer,
+        n_rollout_steps: int,
+    ) -> bool:
+        assert self._last_obs is not None, "No previous observation was provided"
+        assert isinstance(rollout_buffer, MemoRolloutBuffer)
+        self.policy.set_training_mode(False)
+        n_steps = 0
+        rollout_buffer.reset()
+        if self.use_sde:
+            self.policy.reset_noise(env.num_envs)
+        callback.on_rollout_start()
+
+        state: MemoStates = self._last_lstm_states
+        attended = []
+        while n_steps < n_rollout_steps:
+            if self.use_sde and self.sde_sample_freq > 0 and n_steps % self.sde_sample_freq == 0:
+                self.policy.reset_noise(env.num_envs)
+            self._check_finite(self._last_obs)
+            if self.train_prefix == "state" and n_steps % rollout_buffer.chunk_len == 0:
+                rollout_buffer.chunk_states[n_steps] = state.clone()
+
+            with th.no_grad():
+                obs_tensor = obs_as_tensor(self._last_obs, self.device)
+                episode_starts = th.tensor(self._last_episode_starts, dtype=th.bool, device=self.device)
+                actions, values, log_probs, state = self.policy.forward(obs_tensor, state, episode_starts)
+            attended.append(state.pi.tokens_held().float().mean().item())  # tokens held after the step
+            actions = actions.cpu().numpy()
+
+            clipped_actions = actions
+            if isinstance(self.action_space, spaces.Box):
+                clipped_actions = np.clip(actions, self.action_space.low, self.action_space.high)
+
+            new_obs, rewards, dones, infos = env.step(clipped_actions)
+            self.num_timesteps += env.num_envs
+
+            callback.update_locals(locals())
+            if not callback.on_step():
+                self._last_lstm_states = state
+                return False
+
+            self._update_info_buffer(infos, dones)
+            n_steps += 1
+
+            if isinstance(self.action_space, spaces.Discrete):
+                actions = actions.reshape(-1, 1)
+
+            # Bootstrap on time-outs: the terminal observation is step t+1 of the trial, after this step's state.
+            for idx, done_ in enumerate(dones):
+                if (
+                    done_
+                    and infos[idx].get("terminal_observation") is not None
+                    and infos[idx].get("TimeLimit.truncated", False)
+                ):
+                    terminal_obs = self.policy.obs_to_tensor(infos[idx]["terminal_observation"])[0]
+                    with th.no_grad():
+                        no_reset = th.zeros(1, dtype=th.bool, device=self.device)
+                        terminal_value = self.policy.predict_values(terminal_obs, state.select([idx]), no_reset)[0]
+                    rewards[idx] += self.gamma * terminal_value.item()
+
+            rollout_buffer.add(self._last_obs, actions, rewards, self._last_episode_starts, values, log_probs)
+            self._last_obs = new_obs
+            self._last_episode_starts = dones
+
+        with th.no_grad():
+            # The last observation is acted on in the next rollout: peek at its value on a copy of the state.
+            episode_starts = th.tensor(dones, dtype=th.bool, device=self.device)
+            values = self.policy.predict_values(obs_as_tensor(new_obs, self.device), state.clone(), episode_starts)
+        rollout_buffer.compute_returns_and_advantage(last_values=values, dones=dones)
+        self._last_lstm_states = state
+        self.logger.record("memory/attended_tokens", float(np.mean(attended)))
+        self.logger.record(
+            "memory/summaries_held", float(state.pi.mem_len.float().mean()) / max(self.policy.memory_config.l_sum, 1)
+        )
+
+        callback.update_locals(locals())
+        callback.on_rollout_end()
+        return True
+
+    def _check_finite(self, obs: np.ndarray | dict[str, np.ndarray]) -> None:
+        for key, value in obs.items() if isinstance(obs, dict) else [(None, obs)]:
+            if np.issubdtype(value.dtype, np.floating) and not np.isfinite(value).all():
+                env_idx = int(np.flatnonzero(~np.isfinite(value.reshape(len(value), -1)).all(axis=1))[0])
+                where = f" (key {key!r})" if key is not None else ""
+                raise ValueError(
+                    f"Env {env_idx} returned a NaN or inf observation{where} at timestep {self.num_timesteps}: "
+                    "fix the environment, or wrap it in VecCheckNan(raise_exception=True) to find the cause."
+                )
+
+    # ------------------------------------------------------------------ 2. update, 3. history and refresh
+    def train(self) -> None:
+        """RecurrentPPO's PPO update (its loss, unchanged) over trial rows, then the history update and refresh."""
+        super().train()
+        self._advance_history()
+        if self.refresh:
+            self.refresh_memory()
+
+    def _advance_history(self) -> None:
+        buffer = self.rollout_buffer
+        before = self.trial_history.truncated_steps
+        self.trial_history.advance(buffer.observations, buffer.episode_starts > 0.5)
+        self.logger.record("memory/history_steps", float(np.mean(self.trial_history.lengths)))
+        self.logger.record("memory/history_truncated_steps", self.trial_history.truncated_steps)
+        if self.trial_history.truncated_steps > before and self.verbose >= 1:
+            print(f"MemoPPO: trial history truncated to max_history={self.max_history} steps per env.")
+
+    def refresh_memory(self) -> None:
+        """
+        Re-encode every ongoing trial from its history with the current weights (fixed ``l_seg``, eval mode).
+
+        Envs whose next observation starts a new trial are skipped: their memory resets anyway.
+        """
+        start = time.perf_counter()
+        ongoing = [e for e in range(self.n_envs) if self.trial_history.lengths[e] > 0 and not self._last_episode_starts[e]]
+        if ongoing:
+            self._last_lstm_states.assign(ongoing, self.rebuild_state(ongoing))
+        self.logger.record("memory/refresh_s", time.perf_counter() - start)
+
+    def rebuild_state(self, envs: list[int]) -> MemoStates:
+        """
+        The acting state of the given envs, rebuilt from scratch from their trial history.
+
+        :param envs: Env indices.
+        :return: Their state (one row per env, in order).
+        """
+        trials = tuple(self.trial_history.get(e) for e in envs)
+        lengths = np.array([int(self.trial_history.lengths[e]) for e in envs])
+        obs = obs_as_tensor(pad_rows(trials, int(lengths.max())), self.device)
+        return self.policy.states_from_rows(obs, th.as_tensor(lengths, device=self.device))
+
+    # ------------------------------------------------------------------ SB3 plumbing
+    def learn(
+        self: SelfMemoPPO,
+        total_timesteps: int,
+        callback: MaybeCallback = None,
+        log_interval: int = 1,
+        tb_log_name: str = "MemoPPO",
+        reset_num_timesteps: bool = True,
+        progress_bar: bool = False,
+    ) -> SelfMemoPPO:
+        return super().learn(
+            total_timesteps=total_timesteps,
+            callback=callback,
+            log_interval=log_interval,
+            tb_log_name=tb_log_name,
+            reset_num_timesteps=reset_num_timesteps,
+            progress_bar=progress_bar,
+        )
+
+    def _excluded_save_params(self) -> list[str]:
+        return [*super()._excluded_save_params(), "trial_history"]

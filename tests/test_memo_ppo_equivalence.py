@@ -1,0 +1,138 @@
+"""
+Algorithm-level anchor: what MemoPPO recorded while acting equals what its training path recomputes,
+for every variant and prefix mode, with ragged trials and trials continuing across rollouts.
+"""
+
+from __future__ import annotations
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch as th
+from gymnasium import spaces
+from stable_baselines3.common.utils import obs_as_tensor
+from stable_baselines3.common.vec_env import DummyVecEnv
+
+from sb3_memo import MemoPPO
+
+TOL = 1e-5
+
+
+class RaggedEnv(gym.Env):
+    """Random observations; episodes end at random, so envs' trials are ragged."""
+
+    def __init__(self, seed: int, p_end: float = 0.04, dict_obs: bool = False) -> None:
+        box = spaces.Box(-1, 1, (3,), np.float32)
+        self.observation_space = spaces.Dict({"vec": box, "tag": spaces.Discrete(3)}) if dict_obs else box
+        self.action_space = spaces.Discrete(3)
+        self.rng = np.random.default_rng(seed)
+        self.p_end, self.dict_obs = p_end, dict_obs
+
+    def _obs(self):
+        vec = self.rng.uniform(-1, 1, 3).astype(np.float32)
+        return {"vec": vec, "tag": int(self.rng.integers(3))} if self.dict_obs else vec
+
+    def reset(self, *, seed=None, options=None):
+        super().reset(seed=seed)
+        return self._obs(), {}
+
+    def step(self, action):
+        done = bool(self.rng.random() < self.p_end)
+        return self._obs(), float(action == 1), done, False, {}
+
+
+def make_model(variant: str, prefix: str, dict_obs: bool = False, shared: bool = True, **kwargs) -> MemoPPO:
+    env = DummyVecEnv([lambda i=i: RaggedEnv(i, dict_obs=dict_obs) for i in range(3)])
+    memory = dict(variant=variant, d_model=16, n_layers=2, n_heads=2, d_ff=32, l_seg=4, l_sum=2, seg_jitter=0.0)
+    return MemoPPO(
+        "MultiInputPolicy" if dict_obs else "MlpPolicy",
+        env,
+        n_steps=13,  # l_seg does not divide n_steps: segments straddle rollouts
+        batch_size=13,
+        train_prefix=prefix,
+        seed=0,
+        policy_kwargs=dict(memory_kwargs=memory, shared_memory=shared, net_arch=[16]),
+        **kwargs,
+    )
+
+
+def recompute_matches_rollout(model: MemoPPO) -> int:
+    """Compare every loss step of the buffer; return how many were checked."""
+    model.policy.set_training_mode(True)  # training mode: dropout is off and segments are fixed here
+    checked = 0
+    for batch in model.rollout_buffer.get(model.batch_size):
+        actions = batch.actions.long().flatten() if isinstance(model.action_space, spaces.Discrete) else batch.actions
+        with th.no_grad():
+            values, log_prob, _ = model.policy.evaluate_actions(batch.observations, actions, batch.lstm_states)
+        th.testing.assert_close(log_prob, batch.old_log_prob, atol=TOL, rtol=0)
+        th.testing.assert_close(values.flatten(), batch.old_values, atol=TOL, rtol=0)
+        checked += len(log_prob)
+    return checked
+
+
+@pytest.mark.parametrize("variant", ["memo", "rmt", "fct"])
+@pytest.mark.parametrize("prefix", ["grad", "no_grad", "state"])
+def test_rollout_log_probs_and_values_are_recomputed_by_training(variant, prefix):
+    model = make_model(variant, prefix)
+    model._setup_learn(total_timesteps=10_000, callback=None)
+    callback = model._init_callback(None)
+    for rollout in range(3):
+        assert model.collect_rollouts(model.env, callback, model.rollout_buffer, model.n_steps)
+        starts = model.rollout_buffer.episode_starts
+        if rollout > 0:
+            # Some env's first row continues a trial from an earlier rollout, others start fresh mid-rollout.
+            assert (starts[0] == 0).any() and (starts[1:] > 0).any()
+        assert recompute_matches_rollout(model) == model.n_steps * model.n_envs
+        model._advance_history()
+        model.refresh_memory()
+
+
+def test_dict_observations_and_separate_critic():
+    model = make_model("memo", "grad", dict_obs=True, shared=False)
+    model._setup_learn(total_timesteps=10_000, callback=None)
+    callback = model._init_callback(None)
+    for _ in range(2):
+        model.collect_rollouts(model.env, callback, model.rollout_buffer, model.n_steps)
+        assert recompute_matches_rollout(model) == model.n_steps * model.n_envs
+        model._advance_history()
+        model.refresh_memory()
+
+
+@pytest.mark.parametrize("variant", ["memo", "rmt", "fct"])
+def test_refresh_rebuilds_the_acting_state(variant):
+    """After real updates, the refreshed acting state equals one rebuilt from scratch from the history."""
+    model = make_model(variant, "grad", learning_rate=1e-2)
+    weights_before = [p.detach().clone() for p in model.policy.parameters()]
+    model.learn(3 * model.n_steps * model.n_envs)
+    assert any(not th.equal(a, b) for a, b in zip(weights_before, model.policy.parameters(), strict=True))
+    ongoing = [e for e in range(model.n_envs) if model.trial_history.lengths[e] > 0 and not model._last_episode_starts[e]]
+    assert ongoing
+    rebuilt = model.rebuild_state(ongoing)
+    acting = model._last_lstm_states.pi.select(ongoing)
+    for name in ("seg_len", "mem_len", "n_segments", "trial_step"):
+        assert th.equal(getattr(acting, name), getattr(rebuilt.pi, name)), name
+    # Both states give the same next actions and values.
+    obs = obs_as_tensor(model._last_obs, model.device)
+    obs = obs[ongoing]
+    no_reset = th.zeros(len(ongoing), dtype=th.bool)
+    model.policy.set_training_mode(False)
+    with th.no_grad():
+        _, v_a, lp_a, _ = model.policy.forward(obs, model._last_lstm_states.select(ongoing), no_reset, deterministic=True)
+        _, v_b, lp_b, _ = model.policy.forward(obs, rebuilt, no_reset, deterministic=True)
+    th.testing.assert_close(v_a, v_b, atol=TOL, rtol=0)
+    th.testing.assert_close(lp_a, lp_b, atol=TOL, rtol=0)
+
+
+def test_without_refresh_the_cache_is_stale():
+    """The refresh matters: with it off, acting diverges from the history after an update."""
+    model = make_model("memo", "grad", learning_rate=1e-2, refresh=False)
+    model.learn(3 * model.n_steps * model.n_envs)
+    ongoing = [e for e in range(model.n_envs) if model.trial_history.lengths[e] > 4 and not model._last_episode_starts[e]]
+    assert ongoing
+    rebuilt = model.rebuild_state(ongoing)
+    obs = obs_as_tensor(model._last_obs, model.device)[ongoing]
+    no_reset = th.zeros(len(ongoing), dtype=th.bool)
+    with th.no_grad():
+        _, v_a, _, _ = model.policy.forward(obs, model._last_lstm_states.select(ongoing), no_reset)
+        _, v_b, _, _ = model.policy.forward(obs, rebuilt, no_reset)
+    assert (v_a - v_b).abs().max() > 1e-4
