@@ -14,7 +14,7 @@ import numpy as np
 import torch as th
 from gymnasium import spaces
 from stable_baselines3.common.distributions import Distribution
-from stable_baselines3.common.policies import ActorCriticPolicy
+from stable_baselines3.common.policies import ActorCriticPolicy, BasePolicy
 from stable_baselines3.common.torch_layers import (
     BaseFeaturesExtractor,
     CombinedExtractor,
@@ -148,6 +148,10 @@ class MemoActorCriticPolicy(ActorCriticPolicy):
         data.update(memory_kwargs=dict(vars(self.memory_config)), shared_memory=self.shared_memory)
         return data
 
+    def _features(self, obs: PyTorchObs, extractor: BaseFeaturesExtractor) -> th.Tensor:
+        # BasePolicy's version: ActorCriticPolicy's ignores the extractor argument when extractors are not shared.
+        return BasePolicy.extract_features(self, obs, extractor)
+
     # ------------------------------------------------------------------ acting path
     def initial_state(self, n_envs: int, max_steps: int | None = None) -> MemoStates:
         """
@@ -165,12 +169,10 @@ class MemoActorCriticPolicy(ActorCriticPolicy):
     ) -> tuple[th.Tensor | None, th.Tensor | None]:
         """One cached memory step; updates ``state`` in place. Returns the actor and critic latents."""
         episode_starts = th.as_tensor(episode_starts, device=self.device).bool().reshape(-1)
-        trunk = self.memory.step(
-            self.memory_in(self.extract_features(obs, self.pi_features_extractor)), state.pi, episode_starts
-        )
+        trunk = self.memory.step(self.memory_in(self._features(obs, self.pi_features_extractor)), state.pi, episode_starts)
         trunk_vf = trunk
         if self.critic_memory is not None and critic:
-            x_vf = self.critic_memory_in(self.extract_features(obs, self.vf_features_extractor))
+            x_vf = self.critic_memory_in(self._features(obs, self.vf_features_extractor))
             trunk_vf = self.critic_memory.step(x_vf, state.vf, episode_starts)
         latent_pi = self.mlp_extractor.forward_actor(trunk) if actor else None
         latent_vf = self.mlp_extractor.forward_critic(trunk_vf) if critic else None
@@ -296,7 +298,7 @@ class MemoActorCriticPolicy(ActorCriticPolicy):
             flat = {key: value.reshape(R * T, *value.shape[2:]) for key, value in obs.items()}
         else:
             flat = obs.reshape(R * T, *obs.shape[2:])
-        return memory_in(self.extract_features(flat, extractor)).reshape(R, T, -1)
+        return memory_in(self._features(flat, extractor)).reshape(R, T, -1)
 
     @staticmethod
     def _trunk_rows(core: MemoTransformer, x: th.Tensor, rows: MemoRows, init_state) -> th.Tensor:

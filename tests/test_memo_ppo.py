@@ -1,0 +1,364 @@
+"""RecurrentPPO's test patterns, re-done for MemoPPO, plus spaces, predict, save/load, logging and errors."""
+
+from __future__ import annotations
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch as th
+from gymnasium import spaces
+from stable_baselines3.common.callbacks import CallbackList, CheckpointCallback, EvalCallback, StopTrainingOnMaxEpisodes
+from stable_baselines3.common.env_util import make_vec_env
+from stable_baselines3.common.envs import (
+    FakeImageEnv,
+    IdentityEnv,
+    IdentityEnvBox,
+    IdentityEnvMultiBinary,
+    IdentityEnvMultiDiscrete,
+)
+from stable_baselines3.common.evaluation import evaluate_policy
+from stable_baselines3.common.logger import configure
+from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv, VecNormalize
+
+from sb3_memo import MemoPolicy, MemoPPO
+from sb3_memo.common.type_aliases import MemoStates
+
+TINY = dict(d_model=16, n_layers=1, n_heads=2, d_ff=32, l_seg=8, l_sum=2)
+
+
+def tiny_kwargs(**memory):
+    return dict(memory_kwargs={**TINY, **memory}, net_arch=[16])
+
+
+class ToDictWrapper(gym.Wrapper):
+    """sb3-contrib's test wrapper: a Box observation as a Dict."""
+
+    def __init__(self, env: gym.Env) -> None:
+        super().__init__(env)
+        self.observation_space = spaces.Dict({"obs": self.env.observation_space})
+
+    def reset(self, **kwargs):
+        obs, info = self.env.reset(**kwargs)
+        return {"obs": obs}, info
+
+    def step(self, action):
+        obs, *rest = self.env.step(action)
+        return {"obs": obs}, *rest
+
+
+class ObsSpaceEnv(gym.Env):
+    """Random observations from any space, short random episodes."""
+
+    def __init__(self, observation_space: spaces.Space, action_space: spaces.Space | None = None) -> None:
+        self.observation_space, self.action_space = observation_space, action_space or spaces.Discrete(2)
+        self.t = 0
+
+    def reset(self, *, seed=None, options=None):
+        super().reset(seed=seed)
+        self.observation_space.seed(seed)
+        self.t = 0
+        return self.observation_space.sample(), {}
+
+    def step(self, action):
+        self.t += 1
+        return self.observation_space.sample(), 0.0, self.t >= 10, False, {}
+
+
+# ---------------------------------------------------------------------- test_lstm.py patterns
+CRITIC_KWARGS = [
+    {},
+    dict(share_features_extractor=False, shared_memory=False),
+    dict(shared_memory=False),
+    dict(memory_kwargs={**TINY, "dropout": 0.5, "n_layers": 2}),
+    dict(memory_kwargs={**TINY, "variant": "rmt"}),
+    dict(memory_kwargs={**TINY, "variant": "fct"}),
+]
+
+
+@pytest.mark.parametrize("policy_kwargs", CRITIC_KWARGS)
+def test_cnn(policy_kwargs):
+    model = MemoPPO(
+        "CnnPolicy",
+        FakeImageEnv(screen_height=40, screen_width=40, n_channels=3),
+        n_steps=16,
+        batch_size=16,
+        seed=0,
+        policy_kwargs={**tiny_kwargs(), **policy_kwargs, "features_extractor_kwargs": dict(features_dim=32)},
+    )
+    model.learn(total_timesteps=32)
+
+
+@pytest.mark.parametrize("policy_kwargs", CRITIC_KWARGS)
+def test_policy_kwargs(policy_kwargs):
+    model = MemoPPO(
+        "MlpPolicy", "CartPole-v1", n_steps=16, batch_size=16, seed=0, policy_kwargs={**tiny_kwargs(), **policy_kwargs}
+    )
+    model.learn(total_timesteps=32)
+
+
+def test_check():
+    with pytest.raises(ValueError, match="shared_memory=False"):
+        MemoPPO("MlpPolicy", "CartPole-v1", policy_kwargs=dict(share_features_extractor=False, shared_memory=True))
+
+
+@pytest.mark.parametrize("env", ["Pendulum-v1", "CartPole-v1"])
+def test_run(env):
+    MemoPPO("MemoPolicy", env, n_steps=16, batch_size=16, seed=0, policy_kwargs=tiny_kwargs()).learn(total_timesteps=32)
+
+
+def test_run_sde():
+    model = MemoPPO(
+        "MlpMemoPolicy",
+        "Pendulum-v1",
+        n_steps=16,
+        batch_size=16,
+        seed=0,
+        sde_sample_freq=4,
+        use_sde=True,
+        clip_range_vf=0.1,
+        policy_kwargs=tiny_kwargs(),
+    )
+    model.learn(total_timesteps=64)
+
+
+@pytest.mark.parametrize("policy_kwargs", [{}, dict(shared_memory=False)])
+def test_dict_obs(policy_kwargs):
+    env = make_vec_env("CartPole-v1", n_envs=1, wrapper_class=ToDictWrapper)
+    model = MemoPPO(
+        "MultiInputPolicy", env, n_steps=32, batch_size=32, seed=0, policy_kwargs={**tiny_kwargs(), **policy_kwargs}
+    )
+    model.learn(total_timesteps=64)
+    mean, _ = evaluate_policy(model, env, n_eval_episodes=3, warn=False)
+    assert mean > 0
+
+
+def test_multi_dimensional_box_action_space():
+    env = ObsSpaceEnv(spaces.Box(-1, 1, (3,), np.float32), spaces.Box(-1, 1, (2, 2), np.float32))
+    model = MemoPPO("MlpPolicy", env, n_steps=16, batch_size=16, seed=0, policy_kwargs=tiny_kwargs())
+    model.learn(32)
+    evaluate_policy(model, model.get_env(), n_eval_episodes=2, warn=False)
+    action, _ = model.predict(env.observation_space.sample())
+    assert action.shape == (2, 2)
+
+
+@pytest.mark.parametrize("normalize_images", [True, False])
+def test_channel_first_images_under_vec_normalize(normalize_images):
+    env = DummyVecEnv([lambda: FakeImageEnv(screen_height=36, screen_width=36, n_channels=1, channel_first=True)])
+    env = VecNormalize(env)  # float images: NatureCNN must refuse them unless normalize_images=False
+    kwargs = dict(policy_kwargs={**tiny_kwargs(), "normalize_images": normalize_images}, n_steps=64, batch_size=64, seed=0)
+    if normalize_images:
+        with pytest.raises(AssertionError):
+            MemoPPO("CnnPolicy", env, **kwargs)
+    else:
+        MemoPPO("CnnPolicy", env, **kwargs).learn(128)
+
+
+def _deterministic_run():
+    model = MemoPPO("MlpPolicy", "Pendulum-v1", n_steps=50, batch_size=50, n_epochs=2, seed=1, policy_kwargs=tiny_kwargs())
+    model.learn(100)
+    env = model.get_env()
+    obs = env.reset()
+    state, starts = None, np.ones(1, dtype=bool)
+    total_action, total_reward = 0.0, 0.0
+    for _ in range(100):
+        action, state = model.predict(obs, state=state, episode_start=starts, deterministic=False)
+        obs, reward, starts, _ = env.step(action)
+        total_action += float(np.sum(action))
+        total_reward += float(np.sum(reward))
+    return total_action, total_reward
+
+
+def test_deterministic_seeded_runs():
+    assert _deterministic_run() == _deterministic_run()
+
+
+def test_subproc_vec_env():
+    env = make_vec_env("CartPole-v1", n_envs=2, vec_env_cls=SubprocVecEnv)
+    model = MemoPPO("MlpPolicy", env, n_steps=16, batch_size=32, seed=0, policy_kwargs=tiny_kwargs())
+    model.learn(64)
+    actions, state = model.predict(env.reset())
+    assert actions.shape == (2,) and state.pi.batch_size == 2
+    env.close()
+
+
+def test_callbacks_can_stop_training():
+    model = MemoPPO("MlpPolicy", "CartPole-v1", n_steps=32, batch_size=32, seed=0, policy_kwargs=tiny_kwargs())
+    stop = StopTrainingOnMaxEpisodes(max_episodes=2)
+    model.learn(10_000, callback=stop)
+    assert model.num_timesteps < 10_000
+
+
+def test_eval_and_checkpoint_callbacks(tmp_path):
+    model = MemoPPO("MlpPolicy", "CartPole-v1", n_steps=16, batch_size=16, seed=0, policy_kwargs=tiny_kwargs())
+    eval_cb = EvalCallback(make_vec_env("CartPole-v1", n_envs=2), eval_freq=32, n_eval_episodes=2, warn=False)
+    model.learn(64, callback=CallbackList([eval_cb, CheckpointCallback(32, str(tmp_path))]), progress_bar=True)
+    assert eval_cb.last_mean_reward > 0
+    assert list(tmp_path.glob("*.zip"))
+
+
+# ---------------------------------------------------------------------- spaces
+@pytest.mark.parametrize(
+    "obs_space",
+    [
+        spaces.Discrete(5),
+        spaces.MultiDiscrete([3, 4]),
+        spaces.MultiBinary(4),
+        spaces.Box(0, 255, (8, 8, 1), np.uint8),
+        spaces.Dict({"a": spaces.Box(-1, 1, (2,)), "b": spaces.MultiDiscrete([2, 3]), "c": spaces.Discrete(3)}),
+    ],
+)
+def test_observation_spaces(obs_space):
+    policy = "MultiInputPolicy" if isinstance(obs_space, spaces.Dict) else "MlpPolicy"
+    model = MemoPPO(policy, ObsSpaceEnv(obs_space), n_steps=16, batch_size=16, seed=0, policy_kwargs=tiny_kwargs())
+    model.learn(32)
+
+
+@pytest.mark.parametrize(
+    "env",
+    [
+        IdentityEnv(4),
+        IdentityEnvMultiDiscrete(3),
+        IdentityEnvMultiBinary(3),  # RecurrentPPO crashes here (uncast int8 actions)
+        IdentityEnvBox(eps=0.5),
+    ],
+)
+def test_action_spaces(env):
+    model = MemoPPO("MlpPolicy", env, n_steps=16, batch_size=16, seed=0, policy_kwargs=tiny_kwargs())
+    model.learn(32)
+    action, _ = model.predict(env.observation_space.sample())
+    assert env.action_space.contains(action.astype(env.action_space.dtype))
+
+
+def test_unsupported_space_raises_a_value_error():
+    env = ObsSpaceEnv(spaces.Tuple([spaces.Discrete(2), spaces.Discrete(3)]))
+    with pytest.raises(ValueError, match="does not support Tuple observations"):
+        MemoPPO("MlpPolicy", env)
+
+
+# ---------------------------------------------------------------------- predict
+def test_predict_shapes_and_state():
+    env = make_vec_env("CartPole-v1", n_envs=3)
+    model = MemoPPO("MlpPolicy", env, n_steps=16, batch_size=16, seed=0, policy_kwargs=tiny_kwargs())
+    obs = env.reset()
+    actions, state = model.predict(obs)
+    assert actions.shape == (3,) and isinstance(state, MemoStates) and state.pi.batch_size == 3
+    single, single_state = model.predict(obs[0])  # a single observation is a batch of one
+    assert np.shape(single) == () and single_state.pi.batch_size == 1
+    with pytest.raises(ValueError, match="state holds 3 envs"):
+        model.predict(obs[:2], state=state)
+    # Threading the state changes the memory; resetting it with episode_start restores a fresh one.
+    a1, s1 = model.predict(obs, deterministic=True)
+    for _ in range(5):
+        _, s1 = model.predict(obs, state=s1, deterministic=True)
+    a2, _ = model.predict(obs, state=s1, episode_start=np.ones(3, dtype=bool), deterministic=True)
+    np.testing.assert_array_equal(a1, a2)
+    assert (s1.pi.trial_step == 1).all()
+
+
+def test_predict_is_deterministic_in_eval_mode_with_dropout():
+    model = MemoPPO("MlpPolicy", "CartPole-v1", seed=0, policy_kwargs=tiny_kwargs(dropout=0.5))
+    obs = model.get_env().reset()
+    a = [model.predict(obs, deterministic=True)[0] for _ in range(3)]
+    assert all(np.array_equal(a[0], x) for x in a)
+
+
+# ---------------------------------------------------------------------- save / load
+def test_save_load(tmp_path):
+    env = make_vec_env("CartPole-v1", n_envs=2)
+    model = MemoPPO("MlpPolicy", env, n_steps=16, batch_size=16, seed=0, policy_kwargs=tiny_kwargs())
+    model.learn(64)
+    obs = env.reset()
+    state = model.policy.initial_state(2)
+    for _ in range(11):  # crosses a segment close
+        _, state = model.predict(obs, state=state)
+    before = model.predict(obs, state=state.clone(), deterministic=True)[0]
+    model.save(tmp_path / "memo")
+    loaded = MemoPPO.load(tmp_path / "memo", env=env)
+    after = loaded.predict(obs, state=state.clone(), deterministic=True)[0]
+    np.testing.assert_array_equal(before, after)
+    for p, q in zip(model.policy.parameters(), loaded.policy.parameters(), strict=True):
+        assert th.equal(p, q)
+    loaded.learn(32)  # learning continues
+    # Another number of envs.
+    bigger = MemoPPO.load(tmp_path / "memo", env=make_vec_env("CartPole-v1", n_envs=3))
+    bigger.learn(48)
+    assert bigger._last_lstm_states.pi.batch_size == 3
+
+
+def test_policy_save_load(tmp_path):
+    model = MemoPPO(
+        "MlpPolicy", "CartPole-v1", seed=0, policy_kwargs=tiny_kwargs(variant="rmt", l_seg=6), n_steps=16, batch_size=16
+    )
+    obs = model.get_env().reset()
+    model.policy.save(tmp_path / "policy.pth")
+    policy = MemoPolicy.load(tmp_path / "policy.pth")
+    assert policy.memory_config == model.policy.memory_config
+    np.testing.assert_array_equal(policy.predict(obs, deterministic=True)[0], model.predict(obs, deterministic=True)[0])
+
+
+def test_live_cache_is_not_saved(tmp_path):
+    model = MemoPPO("MlpPolicy", "CartPole-v1", n_steps=16, batch_size=16, seed=0, policy_kwargs=tiny_kwargs())
+    model.learn(32)
+    model.save(tmp_path / "m")
+    import zipfile
+
+    data = zipfile.ZipFile(tmp_path / "m.zip").read("data").decode()
+    assert "_last_lstm_states" not in data and "trial_history" not in data
+
+
+# ---------------------------------------------------------------------- logging and errors
+def test_memory_logging_and_tensorboard(tmp_path):
+    model = MemoPPO(
+        "MlpPolicy",
+        "CartPole-v1",
+        n_steps=32,
+        batch_size=32,
+        seed=0,
+        policy_kwargs=tiny_kwargs(),
+        tensorboard_log=str(tmp_path),
+    )
+    model.learn(64)
+    logger = configure(str(tmp_path / "csv"), ["csv"])
+    model.set_logger(logger)
+    model.learn(64, reset_num_timesteps=False)
+    header = (tmp_path / "csv" / "progress.csv").read_text().splitlines()[0].split(",")
+    for key in ("memory/attended_tokens", "memory/summaries_held", "memory/refresh_s", "memory/history_truncated_steps"):
+        assert key in header
+    assert any(tmp_path.glob("MemoPPO_1/events.out.tfevents*"))
+
+
+@pytest.mark.parametrize(
+    "kwargs,match",
+    [
+        (dict(policy_kwargs=dict(memory_kwargs=dict(l_seg=4, l_sum=4))), "l_sum < l_seg"),
+        (dict(policy_kwargs=dict(memory_kwargs=dict(varient="memo"))), "Unknown memory_kwargs"),
+        (dict(batch_size=1000, n_steps=16), "cannot be met"),
+        (dict(train_prefix="cached"), "Unknown train_prefix"),
+        (dict(train_prefix="state", prefix_grad_segments=2), "prefix_grad_segments"),
+        (dict(max_history=0), "max_history"),
+    ],
+)
+def test_bad_configs_raise_at_construction(kwargs, match):
+    with pytest.raises(ValueError, match=match):
+        MemoPPO("MlpPolicy", "CartPole-v1", **kwargs)
+
+
+class NaNEnv(ObsSpaceEnv):
+    def step(self, action):
+        obs, *rest = super().step(action)
+        obs = obs.copy()
+        if self.t == 3:
+            obs[0] = np.nan
+        return obs, *rest
+
+
+def test_nan_observation_names_env_and_step():
+    env = DummyVecEnv([lambda: ObsSpaceEnv(spaces.Box(-1, 1, (2,))), lambda: NaNEnv(spaces.Box(-1, 1, (2,)))])
+    model = MemoPPO("MlpPolicy", env, n_steps=16, batch_size=16, policy_kwargs=tiny_kwargs())
+    with pytest.raises(ValueError, match=r"Env 1 returned a NaN or inf observation at timestep 6"):
+        model.learn(32)
+
+
+def test_short_rows_warn_that_the_summary_writer_gets_no_gradient():
+    with pytest.warns(UserWarning, match="summary writer"):
+        MemoPPO("MlpPolicy", "CartPole-v1", n_steps=12, batch_size=12, train_prefix="no_grad", policy_kwargs=tiny_kwargs())
