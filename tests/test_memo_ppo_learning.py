@@ -1,0 +1,98 @@
+"""Learning checks: a fast memory task in the default suite, CartPoleNoVel as a slow check."""
+
+from __future__ import annotations
+
+import gymnasium as gym
+import numpy as np
+import pytest
+from gymnasium import spaces
+from stable_baselines3 import PPO
+from stable_baselines3.common.env_util import make_vec_env
+from stable_baselines3.common.evaluation import evaluate_policy
+from stable_baselines3.common.vec_env import VecNormalize
+
+from sb3_memo import MemoPPO
+
+
+class CueRecall(gym.Env):
+    """
+    A cue (+1 or -1) is shown at step 0 only; after ``delay`` blank steps the agent must name it.
+
+    Reward 1 for the right answer at the last step, else 0. The query observation is the same for
+    both cues, so a memoryless policy scores 0.5 in expectation. With ``delay > l_seg`` the cue
+    reaches the answer only through a written summary.
+    """
+
+    def __init__(self, delay: int = 12) -> None:
+        self.delay = delay
+        self.observation_space = spaces.Box(-1, 1, (3,), np.float32)
+        self.action_space = spaces.Discrete(2)
+        self.cue, self.t = 1.0, 0
+
+    def _obs(self) -> np.ndarray:
+        cue = self.cue if self.t == 0 else 0.0
+        return np.array([cue, self.t / (self.delay + 1), float(self.t == self.delay + 1)], np.float32)
+
+    def reset(self, *, seed=None, options=None):
+        super().reset(seed=seed)
+        self.cue, self.t = float(self.np_random.choice([-1.0, 1.0])), 0
+        return self._obs(), {}
+
+    def step(self, action):
+        if self.t == self.delay + 1:
+            return self._obs(), float((action == 1) == (self.cue > 0)), True, False, {}
+        self.t += 1
+        return self._obs(), 0.0, False, False, {}
+
+
+RECALL = dict(n_steps=56, batch_size=112, n_epochs=8, learning_rate=1e-3, ent_coef=0.01, seed=0)
+
+
+def score(model) -> float:
+    mean, _ = evaluate_policy(model, make_vec_env(CueRecall, n_envs=8, seed=100), n_eval_episodes=200, warn=False)
+    return mean
+
+
+@pytest.mark.parametrize("train_prefix", ["grad", "state"])
+def test_memo_ppo_solves_cue_recall_where_memoryless_ppo_cannot(train_prefix):
+    memory = dict(d_model=32, n_layers=1, n_heads=2, d_ff=64, l_seg=8, l_sum=2)  # delay 12 > l_seg: needs a summary
+    memo = MemoPPO(
+        "MlpPolicy",
+        make_vec_env(CueRecall, n_envs=8, seed=0),
+        train_prefix=train_prefix,
+        policy_kwargs=dict(memory_kwargs=memory, net_arch=[32]),
+        **RECALL,
+    )
+    memo.learn(9_000)
+    memoryless = PPO("MlpPolicy", make_vec_env(CueRecall, n_envs=8, seed=0), policy_kwargs=dict(net_arch=[32]), **RECALL)
+    memoryless.learn(9_000)
+    assert score(memoryless) < 0.62  # chance is 0.5 (std of the 200-episode mean: 0.035)
+    assert score(memo) > 0.9
+
+
+@pytest.mark.slow
+def test_cartpole_no_vel_reaches_450():
+    import rl_zoo3.import_envs  # noqa: F401  (registers CartPoleNoVel-v1)
+
+    env = VecNormalize(make_vec_env("CartPoleNoVel-v1", n_envs=8, seed=0), norm_reward=False)
+    model = MemoPPO(
+        "MlpPolicy",
+        env,
+        n_steps=32,
+        batch_size=256,
+        gae_lambda=0.8,
+        gamma=0.98,
+        n_epochs=20,
+        learning_rate=1e-3,
+        train_prefix="state",
+        seed=0,
+        policy_kwargs=dict(
+            ortho_init=False,
+            net_arch=dict(pi=[64], vf=[64]),
+            memory_kwargs=dict(d_model=64, n_layers=1, n_heads=4, d_ff=128, l_seg=16, l_sum=2),
+        ),
+    )
+    model.learn(100_000)
+    env.training = False
+    mean, _ = evaluate_policy(model, env, n_eval_episodes=10, warn=False)
+    assert mean >= 450
