@@ -265,9 +265,12 @@ class MemoRolloutBuffer(RolloutBuffer):
         init_state = None
         if self.prefix == "state":
             init_state = self.fresh_states(len(group))
+            by_start: dict[int, list[int]] = {}
             for r, c in enumerate(group):
                 if c.trial_start != c.start:  # continues the acting state stored at the chunk start
-                    init_state.assign([r], self.chunk_states[c.start].select([c.env]))
+                    by_start.setdefault(c.start, []).append(r)
+            for start, rows_ in by_start.items():
+                init_state.assign(rows_, self.chunk_states[start].select([group[r].env for r in rows_]))
         memo_rows = MemoRows(
             observations=self._to_torch_obs(pad_rows(rows, int(lengths.max()))),
             lengths=self.to_torch(lengths).long(),

@@ -134,6 +134,7 @@ class MemoPPO(RecurrentPPO):
             raise ValueError(f"n_steps must be >= 1, got {n_steps}.")
         self.train_prefix, self.prefix_grad_segments = train_prefix, prefix_grad_segments
         self.max_history, self.refresh = max_history, refresh
+        self.refresh_seconds = 0.0  # total spent refreshing (for benchmarks)
         super().__init__(
             policy,
             env,
@@ -376,7 +377,9 @@ class MemoPPO(RecurrentPPO):
         ongoing = [e for e in range(self.n_envs) if self.trial_history.lengths[e] > 0 and not self._last_episode_starts[e]]
         if ongoing:
             self._last_lstm_states.assign(ongoing, self.rebuild_state(ongoing))
-        self.logger.record("memory/refresh_s", time.perf_counter() - start)
+        elapsed = time.perf_counter() - start
+        self.refresh_seconds += elapsed
+        self.logger.record("memory/refresh_s", elapsed)
 
     def rebuild_state(self, envs: list[int]) -> MemoStates:
         """

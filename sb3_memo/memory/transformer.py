@@ -504,6 +504,8 @@ class MemoTransformer(nn.Module):
 
     def _new_kv(self, kvs: list[ConcatKV], B: int, q: int, dev: th.device, dtype: th.dtype):
         """The new tokens' KV per layer (zeros for a block dropped by depth dropout: never read in this call)."""
+        if all(kv.new_k is not None for kv in kvs):
+            return [kv.new_k for kv in kvs], [kv.new_v for kv in kvs]
         cfg = self.config
         empty = th.zeros(B, cfg.n_heads, q, cfg.head_dim, device=dev, dtype=dtype)
         return [kv.new_k if kv.new_k is not None else empty for kv in kvs], [

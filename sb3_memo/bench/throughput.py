@@ -1,0 +1,213 @@
+"""
+``sb3-memo bench throughput``: ``learn()`` env-steps/s of MemoPPO against stock RecurrentPPO.
+
+Both algorithms run the same workloads in one process, one after the other, with the same PPO
+settings, so their ratio is measured side by side (this machine is noisy: compare ratios, not
+absolute numbers across runs). Time is split into collection, training (the PPO update) and,
+for MemoPPO, the refresh after each update.
+
+Workloads:
+
+- ``cartpole``: ``CartPoleNoVel-v1`` with the zoo's tuned ``ppo_lstm`` settings (8 envs, ``n_steps=32``,
+  ``batch_size=256``, 20 epochs, LSTM 64 with a critic LSTM), and MemoPPO at a comparable parameter count.
+- ``long-trial``: the passive T-Maze with a 500-step corridor (501-step trials), 8 envs, ``n_steps=128``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import torch as th
+from rich.console import Console
+from rich.table import Table
+from sb3_contrib import RecurrentPPO
+from stable_baselines3.common.base_class import BaseAlgorithm
+from stable_baselines3.common.callbacks import BaseCallback
+from stable_baselines3.common.env_util import make_vec_env
+from stable_baselines3.common.vec_env import VecNormalize
+from torch import nn
+
+from sb3_memo.memo_ppo import MemoPPO
+
+PREFIX_MODES = ("grad", "no_grad", "state")
+
+
+class PhaseTimer(BaseCallback):
+    """Splits ``learn()`` wall time into collection (rollout start to end) and the rest (the update)."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.collect = self.update = 0.0
+        self._mark = 0.0
+        self._in_rollout = False
+
+    def _on_training_start(self) -> None:
+        self._mark = time.perf_counter()
+
+    def _on_rollout_start(self) -> None:
+        now = time.perf_counter()
+        self.update += now - self._mark
+        self._mark, self._in_rollout = now, True
+
+    def _on_rollout_end(self) -> None:
+        now = time.perf_counter()
+        self.collect += now - self._mark
+        self._mark, self._in_rollout = now, False
+
+    def _on_training_end(self) -> None:
+        if not self._in_rollout:
+            self.update += time.perf_counter() - self._mark
+
+    def _on_step(self) -> bool:
+        return True
+
+
+@dataclass
+class Workload:
+    """An env and the PPO settings both algorithms share."""
+
+    name: str
+    env_id: str
+    ppo: dict[str, Any]
+    lstm_kwargs: dict[str, Any]
+    memo_kwargs: dict[str, Any]
+    env_kwargs: dict[str, Any] = field(default_factory=dict)
+    normalize: bool = False
+    n_envs: int = 8
+
+    def make_env(self, seed: int):
+        if self.env_id.endswith("NoVel-v1"):
+            import rl_zoo3.import_envs  # noqa: F401  (registers the NoVel envs)
+        env = make_vec_env(self.env_id, n_envs=self.n_envs, seed=seed, env_kwargs=self.env_kwargs)
+        return VecNormalize(env, norm_reward=False) if self.normalize else env
+
+
+def workloads() -> dict[str, Workload]:
+    zoo_ppo = dict(n_steps=32, batch_size=256, gae_lambda=0.8, gamma=0.98, n_epochs=20, ent_coef=0.0, learning_rate=1e-3)
+    heads = dict(ortho_init=False, activation_fn=nn.ReLU, net_arch=dict(pi=[64], vf=[64]))
+    return {
+        "cartpole": Workload(
+            "cartpole",
+            "CartPoleNoVel-v1",
+            zoo_ppo,
+            lstm_kwargs=dict(**heads, lstm_hidden_size=64, enable_critic_lstm=True),
+            memo_kwargs=dict(**heads, memory_kwargs=dict(d_model=64, n_layers=1, n_heads=4, d_ff=128, l_seg=16, l_sum=2)),
+            normalize=True,
+        ),
+        "long-trial": Workload(
+            "long-trial",
+            "sb3_memo/TMaze-v0",
+            dict(n_steps=128, batch_size=256, n_epochs=10, gamma=0.99, learning_rate=3e-4),
+            lstm_kwargs=dict(lstm_hidden_size=64, enable_critic_lstm=True, net_arch=[64]),
+            memo_kwargs=dict(net_arch=[64], memory_kwargs=dict(d_model=64, n_layers=1, n_heads=4, d_ff=128, l_seg=64, l_sum=4)),
+            env_kwargs=dict(corridor_length=500),
+        ),
+    }
+
+
+def n_params(model: BaseAlgorithm) -> int:
+    return sum(p.numel() for p in model.policy.parameters())
+
+
+def time_learn(model: BaseAlgorithm, timesteps: int) -> dict[str, float]:
+    """Run ``learn`` and return env-steps/s and the phase split."""
+    timer = PhaseTimer()
+    start = time.perf_counter()
+    model.learn(timesteps, callback=timer)
+    wall = time.perf_counter() - start
+    refresh = getattr(model, "refresh_seconds", 0.0)
+    return dict(
+        steps_per_s=model.num_timesteps / wall,
+        wall_s=wall,
+        collect_s=timer.collect,
+        train_s=timer.update - refresh,
+        refresh_s=refresh,
+        timesteps=model.num_timesteps,
+    )
+
+
+def bench_workload(work: Workload, timesteps: int, prefixes: list[str], seed: int, console: Console) -> list[dict[str, Any]]:
+    rows = []
+    lstm = RecurrentPPO("MlpLstmPolicy", work.make_env(seed), seed=seed, policy_kwargs=work.lstm_kwargs, **work.ppo)
+    rows.append(dict(workload=work.name, algo="RecurrentPPO", prefix="-", params=n_params(lstm), **time_learn(lstm, timesteps)))
+    console.print(_line(rows[-1]))
+    for prefix in prefixes:
+        memo = MemoPPO("MlpPolicy", work.make_env(seed), seed=seed, policy_kwargs=work.memo_kwargs, train_prefix=prefix, **work.ppo)
+        rows.append(dict(workload=work.name, algo="MemoPPO", prefix=prefix, params=n_params(memo), **time_learn(memo, timesteps)))
+        rows[-1]["ratio"] = rows[-1]["steps_per_s"] / rows[0]["steps_per_s"]
+        console.print(_line(rows[-1]))
+    return rows
+
+
+def _line(row: dict[str, Any]) -> str:
+    return (
+        f"  {row['workload']:<10} {row['algo']:<12} {row['prefix']:<7} {row['steps_per_s']:8.0f} steps/s "
+        f"(collect {row['collect_s']:.1f}s, train {row['train_s']:.1f}s, refresh {row['refresh_s']:.1f}s)"
+    )
+
+
+def results_table(rows: list[dict[str, Any]]) -> Table:
+    table = Table(title="learn() throughput: MemoPPO / RecurrentPPO, measured side by side")
+    for col in ("workload", "algo", "train_prefix", "params", "env-steps/s", "ratio", "collect s", "train s", "refresh s", "wall s"):
+        table.add_column(col, justify="left" if col in ("workload", "algo", "train_prefix") else "right")
+    for r in rows:
+        ratio = f"{r['ratio']:.2f}x" if "ratio" in r else "1.00x"
+        table.add_row(
+            r["workload"],
+            r["algo"],
+            r["prefix"],
+            f"{r['params']:,}",
+            f"{r['steps_per_s']:.0f}",
+            ratio,
+            f"{r['collect_s']:.1f}",
+            f"{r['train_s']:.1f}",
+            f"{r['refresh_s']:.1f}",
+            f"{r['wall_s']:.1f}",
+        )
+    return table
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """
+    Register the options of ``sb3-memo bench throughput``.
+
+    :param parser: The sub-command's parser.
+    """
+    parser.add_argument("--workloads", nargs="+", default=list(workloads()), choices=list(workloads()))
+    parser.add_argument("--timesteps", type=int, default=16_384, help="env steps per run")
+    parser.add_argument("--prefix", nargs="+", default=list(PREFIX_MODES), choices=PREFIX_MODES, help="MemoPPO train_prefix modes")
+    parser.add_argument("--threads", type=int, default=1, help="torch threads (1 is fastest for these small models here)")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--json", type=Path, default=Path("bench_results/throughput.json"))
+    parser.set_defaults(handler=main)
+
+
+def main(args: argparse.Namespace) -> int:
+    """
+    Run the throughput bench from parsed arguments.
+
+    :param args: Parsed command-line arguments.
+    :return: Exit status.
+    """
+    console = Console()
+    th.set_num_threads(args.threads)
+    rows = []
+    start = time.perf_counter()
+    for name in args.workloads:
+        console.print(f"[bold]{name}[/bold]: {args.timesteps} env steps per run")
+        rows += bench_workload(workloads()[name], args.timesteps, args.prefix, args.seed, console)
+    console.print(results_table(rows))
+    for name in args.workloads:
+        best = max((r for r in rows if r["workload"] == name and "ratio" in r), key=lambda r: r["ratio"])
+        verdict = "PASS" if best["ratio"] >= 2.0 else "MISS"
+        console.print(f"{name}: best MemoPPO / RecurrentPPO = {best['ratio']:.2f}x (train_prefix={best['prefix']}; target >= 2x: {verdict})")
+    args.json.parent.mkdir(parents=True, exist_ok=True)
+    payload = dict(command=getattr(args, "command_line", ""), threads=args.threads, wall_s=time.perf_counter() - start, rows=rows)
+    args.json.write_text(json.dumps(payload, indent=2))
+    console.print(f"wrote {args.json} ({payload['wall_s']:.0f} s)")
+    return 0
