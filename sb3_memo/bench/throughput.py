@@ -104,7 +104,9 @@ def workloads() -> dict[str, Workload]:
             "sb3_memo/TMaze-v0",
             dict(n_steps=128, batch_size=256, n_epochs=10, gamma=0.99, learning_rate=3e-4),
             lstm_kwargs=dict(lstm_hidden_size=64, enable_critic_lstm=True, net_arch=[64]),
-            memo_kwargs=dict(net_arch=[64], memory_kwargs=dict(d_model=64, n_layers=1, n_heads=4, d_ff=128, l_seg=64, l_sum=4)),
+            memo_kwargs=dict(
+                net_arch=[64], memory_kwargs=dict(d_model=64, n_layers=1, n_heads=4, d_ff=128, l_seg=64, l_sum=4)
+            ),
             env_kwargs=dict(corridor_length=500),
         ),
     }
@@ -134,11 +136,17 @@ def time_learn(model: BaseAlgorithm, timesteps: int) -> dict[str, float]:
 def bench_workload(work: Workload, timesteps: int, prefixes: list[str], seed: int, console: Console) -> list[dict[str, Any]]:
     rows = []
     lstm = RecurrentPPO("MlpLstmPolicy", work.make_env(seed), seed=seed, policy_kwargs=work.lstm_kwargs, **work.ppo)
-    rows.append(dict(workload=work.name, algo="RecurrentPPO", prefix="-", params=n_params(lstm), **time_learn(lstm, timesteps)))
+    rows.append(
+        dict(workload=work.name, algo="RecurrentPPO", prefix="-", params=n_params(lstm), **time_learn(lstm, timesteps))
+    )
     console.print(_line(rows[-1]))
     for prefix in prefixes:
-        memo = MemoPPO("MlpPolicy", work.make_env(seed), seed=seed, policy_kwargs=work.memo_kwargs, train_prefix=prefix, **work.ppo)
-        rows.append(dict(workload=work.name, algo="MemoPPO", prefix=prefix, params=n_params(memo), **time_learn(memo, timesteps)))
+        memo = MemoPPO(
+            "MlpPolicy", work.make_env(seed), seed=seed, policy_kwargs=work.memo_kwargs, train_prefix=prefix, **work.ppo
+        )
+        rows.append(
+            dict(workload=work.name, algo="MemoPPO", prefix=prefix, params=n_params(memo), **time_learn(memo, timesteps))
+        )
         rows[-1]["ratio"] = rows[-1]["steps_per_s"] / rows[0]["steps_per_s"]
         console.print(_line(rows[-1]))
     return rows
@@ -153,7 +161,18 @@ def _line(row: dict[str, Any]) -> str:
 
 def results_table(rows: list[dict[str, Any]]) -> Table:
     table = Table(title="learn() throughput: MemoPPO / RecurrentPPO, measured side by side")
-    for col in ("workload", "algo", "train_prefix", "params", "env-steps/s", "ratio", "collect s", "train s", "refresh s", "wall s"):
+    for col in (
+        "workload",
+        "algo",
+        "train_prefix",
+        "params",
+        "env-steps/s",
+        "ratio",
+        "collect s",
+        "train s",
+        "refresh s",
+        "wall s",
+    ):
         table.add_column(col, justify="left" if col in ("workload", "algo", "train_prefix") else "right")
     for r in rows:
         ratio = f"{r['ratio']:.2f}x" if "ratio" in r else "1.00x"
@@ -180,7 +199,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     """
     parser.add_argument("--workloads", nargs="+", default=list(workloads()), choices=list(workloads()))
     parser.add_argument("--timesteps", type=int, default=16_384, help="env steps per run")
-    parser.add_argument("--prefix", nargs="+", default=list(PREFIX_MODES), choices=PREFIX_MODES, help="MemoPPO train_prefix modes")
+    parser.add_argument(
+        "--prefix", nargs="+", default=list(PREFIX_MODES), choices=PREFIX_MODES, help="MemoPPO train_prefix modes"
+    )
     parser.add_argument("--threads", type=int, default=1, help="torch threads (1 is fastest for these small models here)")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--json", type=Path, default=Path("bench_results/throughput.json"))
@@ -205,9 +226,14 @@ def main(args: argparse.Namespace) -> int:
     for name in args.workloads:
         best = max((r for r in rows if r["workload"] == name and "ratio" in r), key=lambda r: r["ratio"])
         verdict = "PASS" if best["ratio"] >= 2.0 else "MISS"
-        console.print(f"{name}: best MemoPPO / RecurrentPPO = {best['ratio']:.2f}x (train_prefix={best['prefix']}; target >= 2x: {verdict})")
+        console.print(
+            f"{name}: best MemoPPO / RecurrentPPO = {best['ratio']:.2f}x "
+            f"(train_prefix={best['prefix']}; target >= 2x: {verdict})"
+        )
     args.json.parent.mkdir(parents=True, exist_ok=True)
-    payload = dict(command=getattr(args, "command_line", ""), threads=args.threads, wall_s=time.perf_counter() - start, rows=rows)
+    payload = dict(
+        command=getattr(args, "command_line", ""), threads=args.threads, wall_s=time.perf_counter() - start, rows=rows
+    )
     args.json.write_text(json.dumps(payload, indent=2))
     console.print(f"wrote {args.json} ({payload['wall_s']:.0f} s)")
     return 0

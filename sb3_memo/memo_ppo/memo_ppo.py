@@ -74,7 +74,9 @@ class MemoPPO(RecurrentPPO):
         ``"grad"`` re-runs it with gradients through every summary (the paper's recipe); ``"no_grad"``
         re-runs it under ``no_grad``; ``"state"`` starts the row from the acting state stored at the row's
         start (the refreshed rollout-start state, or a later one: a constant prefix, cheapest, like
-        RecurrentPPO's stored states; rows then start mid-segment).
+        RecurrentPPO's stored states; rows then start mid-segment). ``"state"`` is the default because it
+        was the fastest in ``sb3-memo bench throughput`` (see the docs' MemoPPO page); ``"grad"`` is the
+        paper's recipe and costs more as trials grow.
     :param prefix_grad_segments: With ``train_prefix="grad"``, keep gradients only through the last ``k``
         segments before the loss steps (the rest of the prefix runs under ``no_grad``); ``None``: all.
     :param max_history: Most steps of trial history kept per env (``None``: unbounded); truncation is
@@ -120,7 +122,7 @@ class MemoPPO(RecurrentPPO):
         verbose: int = 0,
         seed: int | None = None,
         device: th.device | str = "auto",
-        train_prefix: str = "grad",
+        train_prefix: str = "state",
         prefix_grad_segments: int | None = None,
         max_history: int | None = None,
         refresh: bool = True,

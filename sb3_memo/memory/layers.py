@@ -60,7 +60,7 @@ class RMSNorm(nn.Module):
         self.weight = nn.Parameter(th.ones(dim))
 
     def forward(self, x: th.Tensor) -> th.Tensor:
-        return x * th.rsqrt(x.pow(2).mean(-1, keepdim=True) + self.eps) * self.weight
+        return F.rms_norm(x, (x.shape[-1],), self.weight, self.eps)
 
 
 def rope_angles(positions: th.Tensor, head_dim: int, base: float) -> tuple[th.Tensor, th.Tensor]:
@@ -72,9 +72,21 @@ def rope_angles(positions: th.Tensor, head_dim: int, base: float) -> tuple[th.Te
     :param base: RoPE frequency base.
     :return: ``cos, sin`` of shape ``(B, 1, T, head_dim // 2)``.
     """
-    inv_freq = base ** (-th.arange(0, head_dim, 2, device=positions.device, dtype=th.float32) / head_dim)
-    angles = positions.to(th.float32)[:, None, :, None] * inv_freq  # (B, 1, T, hd/2)
+    angles = positions.to(th.float32)[:, None, :, None] * _inverse_frequencies(
+        head_dim, base, positions.device
+    )  # (B, 1, T, hd/2)
     return angles.cos(), angles.sin()
+
+
+_INV_FREQ: dict[tuple[int, float, th.device], th.Tensor] = {}
+
+
+def _inverse_frequencies(head_dim: int, base: float, device: th.device) -> th.Tensor:
+    # Cached: the acting path computes positions every step and this table never changes.
+    key = (head_dim, base, device)
+    if key not in _INV_FREQ:
+        _INV_FREQ[key] = base ** (-th.arange(0, head_dim, 2, device=device, dtype=th.float32) / head_dim)
+    return _INV_FREQ[key]
 
 
 def apply_rope(x: th.Tensor, cos: th.Tensor, sin: th.Tensor) -> th.Tensor:
@@ -115,8 +127,9 @@ class CausalSelfAttention(nn.Module):
 
     def forward(self, x: th.Tensor, cos: th.Tensor, sin: th.Tensor, mask: th.Tensor, kv: KVSource) -> th.Tensor:
         B, T, C = x.shape
-        q, k, v = self.qkv(x).view(B, T, 3, self.n_heads, self.head_dim).permute(2, 0, 3, 1, 4)  # 3 x (B, H, T, hd)
-        q, k = apply_rope(q, cos, sin), apply_rope(k, cos, sin)
+        qkv = self.qkv(x).view(B, T, 3, self.n_heads, self.head_dim).permute(2, 0, 3, 1, 4)  # (3, B, H, T, hd)
+        q, k = apply_rope(qkv[:2], cos, sin)  # queries and keys rotated in one go
+        v = qkv[2]
         k_all, v_all = kv.extend(k, v)  # (B, H, K, hd)
         y = attend(q, k_all, v_all, mask, self.dropout if self.training else 0.0)
         return self.proj(y.transpose(1, 2).reshape(B, T, C))
@@ -124,7 +137,7 @@ class CausalSelfAttention(nn.Module):
 
 class MLP(nn.Module):
     """
-    GELU MLP, or the LLaMA gated variant ``down(gelu(gate(x)) * up(x))``.
+    GELU MLP (tanh approximation), or the LLaMA gated variant ``down(gelu(gate(x)) * up(x))``.
 
     :param config: The memory config.
     """
@@ -137,9 +150,10 @@ class MLP(nn.Module):
         self.down = nn.Linear(config.d_ff, config.d_model, bias=False)
 
     def forward(self, x: th.Tensor) -> th.Tensor:
+        # The tanh approximation is the reference code's ``gelu_new``, and twice as fast as erf on CPU.
         if self.gate is not None:
-            return self.down(F.gelu(self.gate(x)) * self.up(x))
-        return self.down(F.gelu(self.up(x)))
+            return self.down(F.gelu(self.gate(x), approximate="tanh") * self.up(x))
+        return self.down(F.gelu(self.up(x), approximate="tanh"))
 
 
 class Block(nn.Module):
@@ -161,5 +175,7 @@ class Block(nn.Module):
         self, x: th.Tensor, cos: th.Tensor, sin: th.Tensor, mask: th.Tensor, kv: KVSource, scale: float = 1.0
     ) -> th.Tensor:
         # ``scale`` rescales the residual branches of a block kept under depth dropout.
-        x = x + scale * self.resid_dropout(self.attn(self.attn_norm(x), cos, sin, mask, kv))
-        return x + scale * self.resid_dropout(self.mlp(self.mlp_norm(x)))
+        h = self.resid_dropout(self.attn(self.attn_norm(x), cos, sin, mask, kv))
+        x = x + (h if scale == 1.0 else scale * h)
+        h = self.resid_dropout(self.mlp(self.mlp_norm(x)))
+        return x + (h if scale == 1.0 else scale * h)

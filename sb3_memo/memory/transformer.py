@@ -40,6 +40,15 @@ class _MemoryBlock:
 
 
 @dataclass
+class _PendingSummaries:
+    """Summaries written at the end of a chunk, re-encoded at the start of the next one."""
+
+    summaries: th.Tensor  # (B, l_sum, d) final-normed query outputs
+    valid: th.Tensor  # (B,) rows whose segment closed
+    n: th.Tensor  # (B,) index of the closed segment (positions n*l_sum + k)
+
+
+@dataclass
 class _TrainingMemory:
     """The memory KV carried from segment to segment inside the autograd graph."""
 
@@ -324,6 +333,7 @@ class MemoTransformer(nn.Module):
         outs, gather_index, offset = [], th.zeros(B, T, dtype=th.long, device=dev), 0
         last_chunk = th.full((B,), -1, dtype=th.long, device=dev)  # -1: the state's segment, -2: closed
         chunk_kv: list[tuple[list[th.Tensor], list[th.Tensor], th.Tensor]] = []
+        pending: _PendingSummaries | None = None
         chunk_i = 0
         while True:
             remaining = lengths - start
@@ -342,9 +352,11 @@ class MemoTransformer(nn.Module):
             prefix = seg_prefix if chunk_i == 0 else None
             if cfg.uses_summaries:
                 closing = (j + clen == seg_total) & (clen > 0)
-                out, kv_new = self._summary_chunk(xc, tok_valid, n, j, seg_total, memory, prefix, closing, scales)
+                out, obs_kv, pending = self._summary_chunk(
+                    xc, tok_valid, n, j, seg_total, memory, prefix, pending, closing, scales
+                )
                 if return_state:
-                    chunk_kv.append(([k[:, :, :C] for k in kv_new[0]], [v[:, :, :C] for v in kv_new[1]], clen))
+                    chunk_kv.append((*obs_kv, clen))
                     last_chunk = th.where(clen > 0, th.where(closing, -2, chunk_i), last_chunk)
                 n, j = n + closing.long(), th.where(closing, 0, j + clen)
                 seg_total = th.where(closing, s, seg_total)
@@ -360,6 +372,10 @@ class MemoTransformer(nn.Module):
             chunk_i += 1
             if cfg.tbptt_segments is not None and chunk_i % cfg.tbptt_segments == 0:
                 memory.detach()
+                if pending is not None:
+                    pending = _PendingSummaries(pending.summaries.detach(), pending.valid, pending.n)
+        if pending is not None and return_state:  # the last summaries are only re-encoded when a state is wanted
+            self._append_summaries(memory, *self._reencode(pending.summaries, pending.n, memory, scales), pending.valid)
         if not outs:
             y = x.new_zeros(B, T, cfg.d_model)
         else:
@@ -406,30 +422,62 @@ class MemoTransformer(nn.Module):
         seg_total: th.Tensor,
         memory: _TrainingMemory,
         seg_prefix: tuple[list[th.Tensor], list[th.Tensor], th.Tensor] | None,
+        pending: _PendingSummaries | None,
         closing: th.Tensor,
         scales: list[float | None] | None,
-    ) -> tuple[th.Tensor, tuple[list[th.Tensor], list[th.Tensor]]]:
-        """One segment (or the rest of one) for memo/rmt: ``[memory ; prefix ; obs ; queries]``, then re-encode."""
+    ) -> tuple[th.Tensor, tuple[list[th.Tensor], list[th.Tensor]], _PendingSummaries | None]:
+        """
+        One segment (or the rest of one) for memo/rmt: ``[new summaries ; obs ; queries]`` over the memory.
+
+        The previous segment's summaries are re-encoded as the first tokens of this forward rather than
+        in a pass of their own: they attend only to the older memory and to each other, so their KV is
+        exactly that of a separate re-encoding, and the observations after them see them as memory.
+        """
         cfg, l_sum = self.config, self.config.l_sum
         B, C, _ = xc.shape
         dev = xc.device
         p, qk = th.arange(C, device=dev), th.arange(l_sum, device=dev)
         base = self._base_position(n)
-        positions = th.cat([base[:, None] + j[:, None] + p, (base + seg_total)[:, None] + qk], dim=1)
-        tokens = th.cat([xc, self.summary_queries.expand(B, l_sum, -1)], dim=1)
-        Q = C + l_sum
+        P = 0 if pending is None else l_sum
+        parts, positions = [], []
+        if pending is not None:
+            parts.append(pending.summaries)
+            positions.append((pending.n * l_sum)[:, None] + qk if cfg.variant == "memo" else qk.expand(B, l_sum))
+        parts += [xc, self.summary_queries.expand(B, l_sum, -1)]
+        positions += [base[:, None] + j[:, None] + p, (base + seg_total)[:, None] + qk]
+        tokens, positions = th.cat(parts, dim=1), th.cat(positions, dim=1)
+        Q = P + C + l_sum
 
-        # Keys: [memory | in-progress segment prefix | chunk obs | queries]. Obs rows see obs causally;
-        # query rows see every valid obs and earlier queries; padded rows see themselves (no empty rows).
-        key_parts = []
-        if memory.blocks:
-            key_parts.append(memory.visible()[:, None, :].expand(B, Q, -1))
-        if seg_prefix is not None:
-            key_parts.append(seg_prefix[2][:, None, :].expand(B, Q, -1))
+        # Keys: [memory | in-progress segment prefix | new summaries | chunk obs | queries]. Summary rows see the
+        # older memory (memo) and earlier summaries; obs rows see the memory with the new summaries, and obs
+        # causally; query rows see every valid obs and earlier queries; padded rows see themselves.
         ii = th.arange(Q, device=dev)
-        obs_keys = (ii[:, None] >= p[None, :]) & tok_valid[:, None, :]  # (B, Q, C): queries (ii >= C) see all valid obs
-        obs_keys = obs_keys | (ii[:, None] == p[None, :])
-        query_keys = (ii[:, None] >= C + qk[None, :]).expand(B, Q, l_sum)
+        is_summary = ii < P
+        key_parts = []
+        total_after = memory.total if pending is None else memory.total + l_sum * pending.valid.long()
+        if memory.blocks:
+            valid, index, _ = memory.meta()
+            if cfg.variant == "rmt" or memory.window is None:
+                old_for_summaries = valid if cfg.variant == "memo" else th.zeros_like(valid)
+            else:
+                old_for_summaries = valid & (index >= memory.total[:, None] - memory.window)
+            old_for_rest = valid if memory.window is None else valid & (index >= total_after[:, None] - memory.window)
+            key_parts.append(th.where(is_summary[None, :, None], old_for_summaries[:, None, :], old_for_rest[:, None, :]))
+        if seg_prefix is not None:
+            key_parts.append(seg_prefix[2][:, None, :].expand(B, Q, -1) & ~is_summary[None, :, None])
+        if pending is not None:
+            new_index = memory.total[:, None] + qk
+            new_ok = pending.valid[:, None].expand(B, l_sum)
+            if memory.window is not None:
+                new_ok = new_ok & (new_index >= total_after[:, None] - memory.window)
+            causal = (ii[:, None] >= qk[None, :]) & is_summary[:, None]  # summary rows: causal among themselves
+            summary_keys = th.where(
+                is_summary[None, :, None], causal[None] | (ii[:, None] == qk[None, :])[None], new_ok[:, None, :]
+            )
+            key_parts.append(summary_keys)
+        obs_keys = (ii[:, None] >= P + p[None, :]) & tok_valid[:, None, :] & ~is_summary[:, None]
+        obs_keys = obs_keys | (ii[:, None] == P + p[None, :])
+        query_keys = (ii[:, None] >= P + C + qk[None, :]).expand(B, Q, l_sum)
         mask = th.cat([*key_parts, obs_keys, query_keys], dim=-1)[:, None]  # (B, 1, Q, K)
 
         kvs = []
@@ -442,15 +490,25 @@ class MemoTransformer(nn.Module):
         out = self._run(tokens, positions, mask, kvs, scales)
         kv_new = self._new_kv(kvs, B, Q, dev, xc.dtype)
 
+        if pending is not None:
+            self._append_summaries(memory, [k[:, :, :P] for k in kv_new[0]], [v[:, :, :P] for v in kv_new[1]], pending.valid)
+        obs_kv = ([k[:, :, P : P + C] for k in kv_new[0]], [v[:, :, P : P + C] for v in kv_new[1]])
+        new_pending = None
         if closing.any():
             if cfg.direct_kv:
-                new_k, new_v = [k[:, :, C:] for k in kv_new[0]], [v[:, :, C:] for v in kv_new[1]]
+                q_kv = ([k[:, :, P + C :] for k in kv_new[0]], [v[:, :, P + C :] for v in kv_new[1]])
+                self._append_summaries(memory, *q_kv, closing)
             else:
-                new_k, new_v = self._reencode(out[:, C:], n, memory, scales)
-            index = memory.total[:, None] + qk
-            memory.total = memory.total + l_sum * closing.long()
-            memory.append(_MemoryBlock(new_k, new_v, closing[:, None].expand(B, l_sum), index))
-        return out[:, :C], kv_new
+                new_pending = _PendingSummaries(out[:, P + C :], closing, n)
+        return out[:, P : P + C], obs_kv, new_pending
+
+    @staticmethod
+    def _append_summaries(memory: _TrainingMemory, new_k, new_v, valid: th.Tensor) -> None:
+        """Add one summary block to the memory for the rows in ``valid``."""
+        l_sum = new_k[0].shape[2]
+        index = memory.total[:, None] + th.arange(l_sum, device=valid.device)
+        memory.total = memory.total + l_sum * valid.long()
+        memory.append(_MemoryBlock(new_k, new_v, valid[:, None].expand(-1, l_sum), index))
 
     def _reencode(
         self, summaries: th.Tensor, n: th.Tensor, memory: _TrainingMemory, scales: list[float | None] | None
