@@ -33,6 +33,8 @@ for _env_id, _entry_point in ENV_IDS.items():
     if _env_id not in registry:
         register(id=_env_id, entry_point=_entry_point)
 
+from sb3_memo.envs import variants  # noqa: E402, F401  (fixed-setting ids for config files: TMaze50-v0, ...)
+
 
 def __getattr__(name: str) -> Any:
     if name in _LAZY:

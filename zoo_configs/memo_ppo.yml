@@ -1,0 +1,150 @@
+# MemoPPO (Memo memory) on sb3-memo's benchmarks, matched to ppo_lstm.yml (stock RecurrentPPO).
+#
+# memo_fct.yml and memo_rmt.yml hold the same entries with `variant: fct` / `variant: rmt` (the paper's
+# full-context transformer and RMT baselines, registered as the algos memo_fct and memo_rmt); tests/test_zoo.py
+# checks that they differ from this file only there. Matched budgets: every entry shares n_timesteps, n_envs,
+# n_steps, batch_size, n_epochs, gamma, gae_lambda, learning_rate, clip_range, ent_coef and normalize with
+# ppo_lstm.yml. The trunk is a 1-layer d_model=64 transformer (about 33k parameters, against about 35k for the
+# LSTM 64 with its critic LSTM).
+#
+# Memory keys (policy_kwargs.memory_kwargs, see sb3_memo.memory.MemoConfig): variant, d_model, n_layers, n_heads,
+# d_ff, l_seg (a summary every l_seg steps), l_sum (summary tokens), seg_jitter, dropout, stream_window (streaming
+# KV budget, in training and acting), tbptt_segments (the AC-TBTT baseline), direct_kv (ablation). MemoPPO's own
+# keys go at the top level: train_prefix ("state" | "grad" | "no_grad"), prefix_grad_segments, max_history.
+#
+# "Not tuned yet" means: nobody has run a search or a full-budget training of this entry on this machine. Step
+# budgets marked "estimate" are guesses from the task's size. "Speed here" is env-steps/s of training measured with
+# `sb3-memo compare` over 4k-8k env-steps (1 to 16 rollouts, the first included), 2 runs in parallel with 1 torch
+# thread each, on this 2-core CPU while other jobs shared it (load ~2); durations are budget / speed, so estimates
+# too. Replace them with measured ones.
+
+# Fallback for any other env (used by `python -m sb3_memo.zoo train`, never by `sb3-memo compare`).
+default:
+  n_timesteps: !!float 1e6
+  policy: 'MlpPolicy'
+
+# Not tuned yet; starting point: the zoo's tuned ppo_lstm entry (PPO settings) and the slow learning check
+# tests/test_memo_ppo_learning.py::test_cartpole_no_vel_reaches_450 (memory sizes: l_seg 16, l_sum 2).
+# The learning rate and clip range follow ppo_lstm's linear schedules for matching. 100k steps;
+# speed here: 344 env-steps/s, so ~5 min (estimate).
+CartPoleNoVel-v1:
+  normalize: True
+  n_envs: 8
+  n_timesteps: !!float 1e5
+  policy: 'MlpPolicy'
+  n_steps: 32
+  batch_size: 256
+  gae_lambda: 0.8
+  gamma: 0.98
+  n_epochs: 20
+  ent_coef: 0.0
+  learning_rate: lin_0.001
+  clip_range: lin_0.2
+  train_prefix: state
+  policy_kwargs: "dict(ortho_init=False, activation_fn=nn.ReLU, net_arch=dict(pi=[64], vf=[64]),
+                       memory_kwargs=dict(variant='memo', d_model=64, n_layers=1, n_heads=4, d_ff=128, l_seg=16, l_sum=2))"
+
+# Not tuned yet; starting point: the zoo's tuned ppo_lstm entry (PPO settings, gSDE). One shared memory trunk
+# (shared_memory=False would give the critic its own core, as enable_critic_lstm does, at twice the parameters).
+# l_seg 32 <= batch_size / 2, so the summary writer gets gradients with train_prefix "state". 100k steps;
+# speed here: 312 env-steps/s, so ~5 min (estimate).
+PendulumNoVel-v1:
+  normalize: True
+  n_envs: 4
+  n_timesteps: !!float 1e5
+  policy: 'MlpPolicy'
+  n_steps: 1024
+  batch_size: 128
+  gae_lambda: 0.95
+  gamma: 0.9
+  n_epochs: 10
+  ent_coef: 0.0
+  learning_rate: !!float 1e-3
+  clip_range: 0.2
+  use_sde: True
+  sde_sample_freq: 4
+  train_prefix: state
+  policy_kwargs: "dict(ortho_init=False, activation_fn=nn.ReLU, net_arch=dict(pi=[64], vf=[64]),
+                       memory_kwargs=dict(variant='memo', d_model=64, n_layers=1, n_heads=4, d_ff=128, l_seg=32, l_sum=4))"
+
+# Passive T-Maze, corridor 50. Not tuned yet; PPO settings as ppo_lstm.yml's TMaze50 entry. train_prefix "grad"
+# (the paper's recipe): the loss at the junction reaches the summary written from the clue at step 0 through every
+# summary in between, whatever rollout the clue was in. l_seg 16, l_sum 2: 3 summaries before the junction.
+# Budget 2e5 steps (estimate); speed not measured (TMaze200's 754 env-steps/s would give ~4 min).
+sb3_memo/TMaze50-v0: &tmaze
+  n_envs: 8
+  n_timesteps: !!float 2e5
+  policy: 'MlpPolicy'
+  n_steps: 128
+  batch_size: 128
+  gae_lambda: 0.95
+  gamma: 0.99
+  n_epochs: 10
+  ent_coef: 0.01
+  learning_rate: !!float 3e-4
+  clip_range: 0.2
+  train_prefix: grad
+  policy_kwargs: "dict(ortho_init=False, activation_fn=nn.ReLU, net_arch=dict(pi=[64], vf=[64]),
+                       memory_kwargs=dict(variant='memo', d_model=64, n_layers=1, n_heads=4, d_ff=128, l_seg=16, l_sum=2))"
+
+# Corridor 200. Not tuned yet; as TMaze50 with n_steps = batch_size = 512, l_seg 32, l_sum 4 (6 summaries,
+# 24 memory tokens before the junction). Budget 5e5 steps (estimate);
+# speed here: 754 env-steps/s, so ~11 min (estimate).
+sb3_memo/TMaze200-v0:
+  <<: *tmaze
+  n_timesteps: !!float 5e5
+  n_steps: 512
+  batch_size: 512
+  policy_kwargs: "dict(ortho_init=False, activation_fn=nn.ReLU, net_arch=dict(pi=[64], vf=[64]),
+                       memory_kwargs=dict(variant='memo', d_model=64, n_layers=1, n_heads=4, d_ff=128, l_seg=32, l_sum=4))"
+
+# Corridor 1000. Not tuned yet; n_steps = batch_size = 2048, 4 envs, l_seg 64, l_sum 4 (15 summaries, 60 memory
+# tokens at the junction, against 1000 for the full-context transformer). Budget 2e6 steps (estimate);
+# speed here: 776 env-steps/s, so ~45 min (estimate).
+sb3_memo/TMaze1000-v0:
+  <<: *tmaze
+  n_envs: 4
+  n_timesteps: !!float 2e6
+  n_steps: 2048
+  batch_size: 2048
+  policy_kwargs: "dict(ortho_init=False, activation_fn=nn.ReLU, net_arch=dict(pi=[64], vf=[64]),
+                       memory_kwargs=dict(variant='memo', d_model=64, n_layers=1, n_heads=4, d_ff=128, l_seg=64, l_sum=4))"
+
+# Dark-Key-To-Door in 500-step trials (the paper's key-door task; the paper trains with AMAGO for ~40M steps,
+# l_seg 256 / l_sum 32 at 4 layers). Not tuned yet; CPU-sized: 2 layers, l_seg 64, l_sum 8 (8x compression, as
+# the paper), train_prefix "state" with rows of up to 1024 steps. Budget 2e6 steps (estimate);
+# speed here: 842 env-steps/s, so ~40 min (estimate).
+sb3_memo/DarkKeyToDoorTrial-v0:
+  n_envs: 8
+  n_timesteps: !!float 2e6
+  policy: 'MlpPolicy'
+  n_steps: 1024
+  batch_size: 1024
+  gae_lambda: 0.95
+  gamma: 0.99
+  n_epochs: 10
+  ent_coef: 0.01
+  learning_rate: !!float 3e-4
+  clip_range: 0.2
+  train_prefix: state
+  policy_kwargs: "dict(ortho_init=False, activation_fn=nn.ReLU, net_arch=dict(pi=[64], vf=[64]),
+                       memory_kwargs=dict(variant='memo', d_model=64, n_layers=2, n_heads=4, d_ff=128, l_seg=64, l_sum=8))"
+
+# Multi-goal PointMaze in 2000-step trials (the paper's ExtObjNav at CPU scale). Not tuned yet; l_seg 128,
+# l_sum 16 (8x compression), rows of up to 2048 steps. Budget 5e6 steps (estimate); speed not measured.
+sb3_memo/MultiGoalPointMazeTrial-v0:
+  normalize: True
+  n_envs: 4
+  n_timesteps: !!float 5e6
+  policy: 'MlpPolicy'
+  n_steps: 2048
+  batch_size: 2048
+  gae_lambda: 0.95
+  gamma: 0.99
+  n_epochs: 10
+  ent_coef: 0.01
+  learning_rate: !!float 3e-4
+  clip_range: 0.2
+  train_prefix: state
+  policy_kwargs: "dict(ortho_init=False, activation_fn=nn.ReLU, net_arch=dict(pi=[64], vf=[64]),
+                       memory_kwargs=dict(variant='memo', d_model=64, n_layers=2, n_heads=4, d_ff=128, l_seg=128, l_sum=16))"
