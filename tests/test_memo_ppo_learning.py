@@ -72,6 +72,13 @@ def test_memo_ppo_solves_cue_recall_where_memoryless_ppo_cannot(train_prefix):
 
 @pytest.mark.slow
 def test_cartpole_no_vel_reaches_450():
+    """
+    The zoo's tuned ppo_lstm budget (100k steps, 8 envs, VecNormalize) must reach a mean eval reward of 450.
+
+    Status (2026-12-14): fails. With the zoo's learning rate 1e-3 MemoPPO stayed at 38.8 after 100k
+    steps (167 s); with 3e-4 (below) its training reward was 171 at 61k steps and still rising. Tuning
+    is open work (see the MemoPPO docs page).
+    """
     import rl_zoo3.import_envs  # noqa: F401  (registers CartPoleNoVel-v1)
 
     env = VecNormalize(make_vec_env("CartPoleNoVel-v1", n_envs=8, seed=0), norm_reward=False)
@@ -83,7 +90,7 @@ def test_cartpole_no_vel_reaches_450():
         gae_lambda=0.8,
         gamma=0.98,
         n_epochs=20,
-        learning_rate=1e-3,
+        learning_rate=3e-4,
         train_prefix="state",
         seed=0,
         policy_kwargs=dict(
