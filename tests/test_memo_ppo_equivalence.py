@@ -5,6 +5,8 @@ for every variant and prefix mode, with ragged trials and trials continuing acro
 
 from __future__ import annotations
 
+import contextlib
+
 import gymnasium as gym
 import numpy as np
 import pytest
@@ -41,14 +43,16 @@ class RaggedEnv(gym.Env):
         return self._obs(), float(action == 1), done, False, {}
 
 
-def make_model(variant: str, prefix: str, dict_obs: bool = False, shared: bool = True, **kwargs) -> MemoPPO:
+def make_model(
+    variant: str, prefix: str, dict_obs: bool = False, shared: bool = True, batch_size: int = 13, **kwargs
+) -> MemoPPO:
     env = DummyVecEnv([lambda i=i: RaggedEnv(i, dict_obs=dict_obs) for i in range(3)])
     memory = dict(variant=variant, d_model=16, n_layers=2, n_heads=2, d_ff=32, l_seg=4, l_sum=2, seg_jitter=0.0)
     return MemoPPO(
         "MultiInputPolicy" if dict_obs else "MlpPolicy",
         env,
         n_steps=13,  # l_seg does not divide n_steps: segments straddle rollouts
-        batch_size=13,
+        batch_size=batch_size,
         train_prefix=prefix,
         seed=0,
         policy_kwargs=dict(memory_kwargs=memory, shared_memory=shared, net_arch=[16]),
@@ -85,6 +89,22 @@ def test_rollout_log_probs_and_values_are_recomputed_by_training(variant, prefix
         assert recompute_matches_rollout(model) == model.n_steps * model.n_envs
         model._advance_history()
         model.refresh_memory()
+
+
+@pytest.mark.parametrize("prefix", ["grad", "no_grad", "state"])
+def test_rows_split_inside_a_rollout(prefix):
+    """batch_size < n_steps: rows are cut every 5 steps; "state" rows start from states stored mid-rollout."""
+    with pytest.warns(UserWarning, match="summary writer") if prefix != "grad" else contextlib.nullcontext():
+        model = make_model("memo", prefix, batch_size=5)
+    model._setup_learn(total_timesteps=10_000, callback=None)
+    callback = model._init_callback(None)
+    for _ in range(2):
+        model.collect_rollouts(model.env, callback, model.rollout_buffer, model.n_steps)
+        assert recompute_matches_rollout(model) == model.n_steps * model.n_envs
+        model._advance_history()
+        model.refresh_memory()
+    if prefix == "state":
+        assert sorted(model.rollout_buffer.chunk_states) == [0, 5, 10]
 
 
 def test_dict_observations_and_separate_critic():
