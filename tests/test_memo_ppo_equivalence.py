@@ -74,13 +74,11 @@ def recompute_matches_rollout(model: MemoPPO) -> int:
     return checked
 
 
-@pytest.mark.parametrize("variant", ["memo", "rmt", "fct"])
-@pytest.mark.parametrize("prefix", ["grad", "no_grad", "state"])
-def test_rollout_log_probs_and_values_are_recomputed_by_training(variant, prefix):
-    model = make_model(variant, prefix)
+def check_rollouts(model: MemoPPO, n_rollouts: int) -> None:
+    """Collect rollouts, check every loss step against the training path, then update history and refresh."""
     model._setup_learn(total_timesteps=10_000, callback=None)
     callback = model._init_callback(None)
-    for rollout in range(3):
+    for rollout in range(n_rollouts):
         assert model.collect_rollouts(model.env, callback, model.rollout_buffer, model.n_steps)
         starts = model.rollout_buffer.episode_starts
         if rollout > 0:
@@ -91,31 +89,25 @@ def test_rollout_log_probs_and_values_are_recomputed_by_training(variant, prefix
         model.refresh_memory()
 
 
+@pytest.mark.parametrize("variant", ["memo", "rmt", "fct"])
+@pytest.mark.parametrize("prefix", ["grad", "no_grad", "state"])
+def test_rollout_log_probs_and_values_are_recomputed_by_training(variant, prefix):
+    check_rollouts(make_model(variant, prefix), 3)
+
+
 @pytest.mark.parametrize("prefix", ["grad", "no_grad", "state"])
 def test_rows_split_inside_a_rollout(prefix):
     """batch_size < n_steps: rows are cut every 5 steps; "state" rows start from states stored mid-rollout."""
     with pytest.warns(UserWarning, match="summary writer") if prefix != "grad" else contextlib.nullcontext():
         model = make_model("memo", prefix, batch_size=5)
-    model._setup_learn(total_timesteps=10_000, callback=None)
-    callback = model._init_callback(None)
-    for _ in range(2):
-        model.collect_rollouts(model.env, callback, model.rollout_buffer, model.n_steps)
-        assert recompute_matches_rollout(model) == model.n_steps * model.n_envs
-        model._advance_history()
-        model.refresh_memory()
+    check_rollouts(model, 2)
     if prefix == "state":
         assert sorted(model.rollout_buffer.chunk_states) == [0, 5, 10]
 
 
 def test_dict_observations_and_separate_critic():
     model = make_model("memo", "grad", dict_obs=True, shared=False)
-    model._setup_learn(total_timesteps=10_000, callback=None)
-    callback = model._init_callback(None)
-    for _ in range(2):
-        model.collect_rollouts(model.env, callback, model.rollout_buffer, model.n_steps)
-        assert recompute_matches_rollout(model) == model.n_steps * model.n_envs
-        model._advance_history()
-        model.refresh_memory()
+    check_rollouts(model, 2)
 
 
 @pytest.mark.parametrize("variant", ["memo", "rmt", "fct"])
