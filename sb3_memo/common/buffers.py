@@ -203,6 +203,7 @@ class MemoRolloutBuffer(RolloutBuffer):
     def reset(self) -> None:
         super().reset()
         self.chunk_states = {}
+        self._samples: dict[tuple[int, ...], MemoRolloutBufferSamples] = {}
 
     # ------------------------------------------------------------------ layout
     def chunks(self) -> list[TrainingChunk]:
@@ -219,19 +220,19 @@ class MemoRolloutBuffer(RolloutBuffer):
                 out.append(TrainingChunk(env, a, b, trial_start))
         return out
 
-    def _pack(self, chunks: list[TrainingChunk], batch_size: int) -> list[list[TrainingChunk]]:
-        """Balance chunks over ``ceil(total / batch_size)`` minibatches (longest first, random ties)."""
+    def _pack(self, chunks: list[TrainingChunk], batch_size: int) -> list[tuple[int, ...]]:
+        """Balance chunks over ``ceil(total / batch_size)`` minibatches (longest first, random ties); chunk indices."""
         total = sum(c.end - c.start for c in chunks)
         n_batches = max(1, -(-total // batch_size))
         order = np.random.permutation(len(chunks))
         order = sorted(order, key=lambda i: -(chunks[i].end - chunks[i].start))
-        bins: list[list[TrainingChunk]] = [[] for _ in range(n_batches)]
+        bins: list[list[int]] = [[] for _ in range(n_batches)]
         loads = np.zeros(n_batches, dtype=np.int64)
         for i in order:
             k = int(np.argmin(loads))
-            bins[k].append(chunks[i])
+            bins[k].append(int(i))
             loads[k] += chunks[i].end - chunks[i].start
-        return [bins[k] for k in np.random.permutation(n_batches) if bins[k]]
+        return [tuple(sorted(bins[k])) for k in np.random.permutation(n_batches) if bins[k]]
 
     def _row_observations(self, chunk: TrainingChunk) -> tuple[ObsArray, int]:
         """The observations of a chunk's row and the index of its first loss step."""
@@ -254,8 +255,16 @@ class MemoRolloutBuffer(RolloutBuffer):
     def get(self, batch_size: int | None = None) -> Generator[MemoRolloutBufferSamples, None, None]:
         assert self.full, "The rollout buffer must be full before sampling."
         batch_size = batch_size or self.buffer_size * self.n_envs
-        for group in self._pack(self.chunks(), batch_size):
-            yield self._get_samples(group)
+        chunks = self.chunks()
+        # Rows do not depend on the weights: a minibatch that recurs in the next epoch (always, when one
+        # minibatch holds the whole rollout) is reused instead of rebuilt. Only the last epoch's are kept.
+        previous, self._samples = self._samples, {}
+        for group in self._pack(chunks, batch_size):
+            samples = previous.get(group)
+            if samples is None:
+                samples = self._get_samples([chunks[i] for i in group])
+            self._samples[group] = samples
+            yield samples
 
     def _get_samples(self, group: list[TrainingChunk]) -> MemoRolloutBufferSamples:  # type: ignore[override]
         rows, loss_start = zip(*(self._row_observations(c) for c in group), strict=True)
@@ -333,6 +342,7 @@ class DictMemoRolloutBuffer(DictRolloutBuffer, MemoRolloutBuffer):
     def reset(self) -> None:
         DictRolloutBuffer.reset(self)
         self.chunk_states = {}
+        self._samples = {}
 
     def get(self, batch_size: int | None = None) -> Generator[MemoRolloutBufferSamples, None, None]:
         return MemoRolloutBuffer.get(self, batch_size)

@@ -73,7 +73,8 @@ class MemoActorCriticPolicy(ActorCriticPolicy):
     :param share_features_extractor: One extractor for actor and critic; ``False`` needs ``shared_memory=False``.
     :param normalize_images: Divide image observations by 255.
     :param optimizer_class: Optimizer.
-    :param optimizer_kwargs: Its keyword arguments, excluding the learning rate.
+    :param optimizer_kwargs: Its keyword arguments, excluding the learning rate (default for Adam: SB3's
+        ``eps=1e-5``, with ``fused=True``).
     :param memory_kwargs: The memory config (:class:`~sb3_memo.memory.MemoConfig` or a dict of its fields):
         variant, sizes, ``l_seg``, ``l_sum``, segment randomisation, dropout, windows.
     :param shared_memory: Actor and critic share the memory trunk (not detached: the value loss trains it too).
@@ -109,6 +110,9 @@ class MemoActorCriticPolicy(ActorCriticPolicy):
                 "also pass shared_memory=False."
             )
         self.shared_memory = shared_memory
+        if optimizer_class is th.optim.Adam and optimizer_kwargs is None:
+            # SB3's PPO default (eps=1e-5), with the fused kernel: one kernel per step instead of one per tensor.
+            optimizer_kwargs = dict(eps=1e-5, fused=True)
         super().__init__(
             observation_space,
             action_space,
