@@ -75,9 +75,8 @@ def test_cartpole_no_vel_reaches_450():
     """
     The zoo's tuned ppo_lstm budget (100k steps, 8 envs, VecNormalize) must reach a mean eval reward of 450.
 
-    Status (2026-12-14): fails. With the zoo's learning rate 1e-3 MemoPPO stayed at 38.8 after 100k
-    steps (167 s); with 3e-4 (below) its training reward was 171 at 61k steps and still rising. Tuning
-    is open work (see the MemoPPO docs page).
+    Status (2026-12-14): fails. With the zoo's learning rate 1e-3 MemoPPO ended at 38.8 after 100k
+    steps (167 s); with 3e-4 (below) at 146.9 (142 s). Tuning is open work (see the MemoPPO docs page).
     """
     import rl_zoo3.import_envs  # noqa: F401  (registers CartPoleNoVel-v1)
 
