@@ -277,7 +277,7 @@ class MemoPPO(RecurrentPPO):
         callback.on_rollout_start()
 
         state: MemoStates = self._last_lstm_states
-        attended = []
+        attended = th.zeros((), device=self.device)  # summed on device: no host sync per step
         while n_steps < n_rollout_steps:
             if self.use_sde and self.sde_sample_freq > 0 and n_steps % self.sde_sample_freq == 0:
                 self.policy.reset_noise(env.num_envs)
@@ -289,7 +289,7 @@ class MemoPPO(RecurrentPPO):
                 obs_tensor = obs_as_tensor(self._last_obs, self.device)
                 episode_starts = th.tensor(self._last_episode_starts, dtype=th.bool, device=self.device)
                 actions, values, log_probs, state = self.policy.forward(obs_tensor, state, episode_starts)
-            attended.append(state.pi.tokens_held().float().mean().item())  # tokens held after the step
+            attended += state.pi.tokens_held().sum()  # tokens held after the step
             actions = actions.cpu().numpy()
 
             clipped_actions = actions
@@ -333,7 +333,7 @@ class MemoPPO(RecurrentPPO):
             values = self.policy.predict_values(obs_as_tensor(new_obs, self.device), state.clone(), episode_starts)
         rollout_buffer.compute_returns_and_advantage(last_values=values, dones=dones)
         self._last_lstm_states = state
-        self.logger.record("memory/attended_tokens", float(np.mean(attended)))
+        self.logger.record("memory/attended_tokens", attended.item() / max(n_steps * env.num_envs, 1))
         self.logger.record(
             "memory/summaries_held", float(state.pi.mem_len.float().mean()) / max(self.policy.memory_config.l_sum, 1)
         )
