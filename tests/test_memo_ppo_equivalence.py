@@ -25,14 +25,19 @@ class RaggedEnv(gym.Env):
 
     def __init__(self, seed: int, p_end: float = 0.04, dict_obs: bool = False) -> None:
         box = spaces.Box(-1, 1, (3,), np.float32)
-        self.observation_space = spaces.Dict({"vec": box, "tag": spaces.Discrete(3)}) if dict_obs else box
+        flag = spaces.Box(0, 1, (1,), np.float32)  # like TrialWrapper's inner-episode-start feature
+        self.observation_space = (
+            spaces.Dict({"vec": box, "tag": spaces.Discrete(3), "episode_start": flag}) if dict_obs else box
+        )
         self.action_space = spaces.Discrete(3)
         self.rng = np.random.default_rng(seed)
         self.p_end, self.dict_obs = p_end, dict_obs
 
     def _obs(self):
         vec = self.rng.uniform(-1, 1, 3).astype(np.float32)
-        return {"vec": vec, "tag": int(self.rng.integers(3))} if self.dict_obs else vec
+        if not self.dict_obs:
+            return vec
+        return {"vec": vec, "tag": int(self.rng.integers(3)), "episode_start": np.float32([self.rng.random() < 0.2])}
 
     def reset(self, *, seed=None, options=None):
         super().reset(seed=seed)
@@ -44,10 +49,18 @@ class RaggedEnv(gym.Env):
 
 
 def make_model(
-    variant: str, prefix: str, dict_obs: bool = False, shared: bool = True, batch_size: int = 13, **kwargs
+    variant: str,
+    prefix: str,
+    dict_obs: bool = False,
+    shared: bool = True,
+    batch_size: int = 13,
+    memory_extra: dict | None = None,
+    policy_extra: dict | None = None,
+    **kwargs,
 ) -> MemoPPO:
     env = DummyVecEnv([lambda i=i: RaggedEnv(i, dict_obs=dict_obs) for i in range(3)])
     memory = dict(variant=variant, d_model=16, n_layers=2, n_heads=2, d_ff=32, l_seg=4, l_sum=2, seg_jitter=0.0)
+    memory.update(memory_extra or {})
     return MemoPPO(
         "MultiInputPolicy" if dict_obs else "MlpPolicy",
         env,
@@ -55,7 +68,7 @@ def make_model(
         batch_size=batch_size,
         train_prefix=prefix,
         seed=0,
-        policy_kwargs=dict(memory_kwargs=memory, shared_memory=shared, net_arch=[16]),
+        policy_kwargs=dict(memory_kwargs=memory, shared_memory=shared, net_arch=[16], **(policy_extra or {})),
         **kwargs,
     )
 
@@ -103,6 +116,24 @@ def test_rows_split_inside_a_rollout(prefix):
     check_rollouts(model, 2)
     if prefix == "state":
         assert sorted(model.rollout_buffer.chunk_states) == [0, 5, 10]
+
+
+@pytest.mark.parametrize("prefix", ["grad", "no_grad", "state"])
+def test_no_inter_episode_attention_reads_inner_episode_starts_from_observations(prefix):
+    model = make_model(
+        "fct",
+        prefix,
+        dict_obs=True,
+        memory_extra=dict(inter_episode_attention=False),
+        policy_extra=dict(inner_episode_flag="episode_start"),
+    )
+    check_rollouts(model, 2)
+    assert (model._last_lstm_states.pi.episode > 1).any()  # inner episodes were counted while acting
+
+
+def test_no_inter_episode_attention_needs_the_flag():
+    with pytest.raises(ValueError, match="inner_episode_flag"):
+        make_model("fct", "grad", dict_obs=True, memory_extra=dict(inter_episode_attention=False))
 
 
 def test_dict_observations_and_separate_critic():

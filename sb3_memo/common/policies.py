@@ -79,6 +79,9 @@ class MemoActorCriticPolicy(ActorCriticPolicy):
         variant, sizes, ``l_seg``, ``l_sum``, segment randomisation, dropout, windows.
     :param shared_memory: Actor and critic share the memory trunk (not detached: the value loss trains it too).
         ``False`` gives the critic its own memory core of the same config.
+    :param inner_episode_flag: Where the observation says that an inner episode starts (a Dict key, such as
+        :class:`~sb3_memo.common.wrappers.TrialWrapper`'s ``"episode_start"``, or an index into a flat Box).
+        Needed by the no-IEA baseline (``inter_episode_attention=False``); unused otherwise.
     """
 
     def __init__(
@@ -102,8 +105,15 @@ class MemoActorCriticPolicy(ActorCriticPolicy):
         optimizer_kwargs: dict[str, Any] | None = None,
         memory_kwargs: dict[str, Any] | MemoConfig | None = None,
         shared_memory: bool = True,
+        inner_episode_flag: str | int | None = None,
     ) -> None:
         self.memory_config = make_memory_config(memory_kwargs)
+        if not self.memory_config.inter_episode_attention and inner_episode_flag is None:
+            raise ValueError(
+                "inter_episode_attention=False (no-IEA) needs the inner-episode starts: pass "
+                "inner_episode_flag='episode_start' (TrialWrapper's Dict key) or the index of that feature in a flat Box."
+            )
+        self.inner_episode_flag = inner_episode_flag
         if not share_features_extractor and shared_memory:
             raise ValueError(
                 "share_features_extractor=False gives the critic its own features, so it needs its own memory: "
@@ -149,7 +159,11 @@ class MemoActorCriticPolicy(ActorCriticPolicy):
 
     def _get_constructor_parameters(self) -> dict[str, Any]:
         data = super()._get_constructor_parameters()
-        data.update(memory_kwargs=dict(vars(self.memory_config)), shared_memory=self.shared_memory)
+        data.update(
+            memory_kwargs=dict(vars(self.memory_config)),
+            shared_memory=self.shared_memory,
+            inner_episode_flag=self.inner_episode_flag,
+        )
         return data
 
     def _features(self, obs: PyTorchObs, extractor: BaseFeaturesExtractor) -> th.Tensor:
@@ -168,16 +182,28 @@ class MemoActorCriticPolicy(ActorCriticPolicy):
         vf = None if self.critic_memory is None else self.critic_memory.initial_state(n_envs, self.device, max_steps)
         return MemoStates(self.memory.initial_state(n_envs, self.device, max_steps), vf)
 
+    def _inner_starts(self, obs: PyTorchObs) -> th.Tensor | None:
+        """``(*batch)`` inner-episode-start flags read from the observation (no-IEA only), else ``None``."""
+        if self.memory_config.inter_episode_attention:
+            return None
+        flag = self.inner_episode_flag
+        if isinstance(obs, dict):
+            value = obs[flag]
+            return value.reshape(*value.shape[: value.dim() - len(self.observation_space[flag].shape)], -1)[..., 0] > 0.5
+        return obs[..., flag] > 0.5
+
     def _step_latents(
         self, obs: PyTorchObs, state: MemoStates, episode_starts: th.Tensor, actor: bool = True, critic: bool = True
     ) -> tuple[th.Tensor | None, th.Tensor | None]:
         """One cached memory step; updates ``state`` in place. Returns the actor and critic latents."""
         episode_starts = th.as_tensor(episode_starts, device=self.device).bool().reshape(-1)
-        trunk = self.memory.step(self.memory_in(self._features(obs, self.pi_features_extractor)), state.pi, episode_starts)
+        inner = self._inner_starts(obs)
+        x = self.memory_in(self._features(obs, self.pi_features_extractor))
+        trunk = self.memory.step(x, state.pi, episode_starts, inner)
         trunk_vf = trunk
         if self.critic_memory is not None and critic:
             x_vf = self.critic_memory_in(self._features(obs, self.vf_features_extractor))
-            trunk_vf = self.critic_memory.step(x_vf, state.vf, episode_starts)
+            trunk_vf = self.critic_memory.step(x_vf, state.vf, episode_starts, inner)
         latent_pi = self.mlp_extractor.forward_actor(trunk) if actor else None
         latent_vf = self.mlp_extractor.forward_critic(trunk_vf) if critic else None
         return latent_pi, latent_vf
@@ -305,7 +331,7 @@ class MemoActorCriticPolicy(ActorCriticPolicy):
         return memory_in(self._features(flat, extractor)).reshape(R, T, -1)
 
     @staticmethod
-    def _trunk_rows(core: MemoTransformer, x: th.Tensor, rows: MemoRows, init_state) -> th.Tensor:
+    def _trunk_rows(core: MemoTransformer, x: th.Tensor, rows: MemoRows, init_state, inner: th.Tensor | None) -> th.Tensor:
         """Re-run rows of tokens through ``core``; return the outputs at the loss steps, ``(N, d_model)``."""
         R, T, _ = x.shape
         s = core.draw_segment_length()
@@ -315,17 +341,22 @@ class MemoActorCriticPolicy(ActorCriticPolicy):
             # k = 0: the whole prefix under no_grad; k > 0: from the segment boundary k segments before the loss steps.
             grad_start = rows.loss_start.clone() if k == 0 else th.clamp(rows.loss_start // s - k, min=0) * s
         if int(grad_start.max()) == 0:
-            y, _ = core.forward_trials(x, rows.lengths, state=init_state, segment_length=s)
+            y, _ = core.forward_trials(x, rows.lengths, state=init_state, inner_episode_starts=inner, segment_length=s)
             t = th.arange(T, device=x.device)
             return y[(t >= rows.loss_start[:, None]) & (t < rows.lengths[:, None])]
         with th.no_grad():
-            _, prefix_state = core.forward_trials(x.detach(), grad_start, segment_length=s, return_state=True)
+            _, prefix_state = core.forward_trials(
+                x.detach(), grad_start, inner_episode_starts=inner, segment_length=s, return_state=True
+            )
         rest = rows.lengths - grad_start
         width = int(rest.max())
         t = th.arange(width, device=x.device)
         src = th.clamp(grad_start[:, None] + t, max=T - 1)
         x_rest = x.gather(1, src[..., None].expand(R, width, x.shape[-1]))
-        y, _ = core.forward_trials(x_rest, rest, state=prefix_state, segment_length=s, state_segment_length=s)
+        inner_rest = None if inner is None else inner.gather(1, src)
+        y, _ = core.forward_trials(
+            x_rest, rest, state=prefix_state, inner_episode_starts=inner_rest, segment_length=s, state_segment_length=s
+        )
         return y[(t >= (rows.loss_start - grad_start)[:, None]) & (t < rest[:, None])]
 
     def evaluate_actions(
@@ -344,7 +375,8 @@ class MemoActorCriticPolicy(ActorCriticPolicy):
         trunks = []
         for i, (core, memory_in, extractor) in enumerate(self._memory_paths()):
             init = None if rows.init_state is None else rows.init_state[i]
-            trunks.append(self._trunk_rows(core, self._row_tokens(rows.observations, memory_in, extractor), rows, init))
+            x = self._row_tokens(rows.observations, memory_in, extractor)
+            trunks.append(self._trunk_rows(core, x, rows, init, self._inner_starts(rows.observations)))
         latent_pi, latent_vf = self.mlp_extractor.forward_actor(trunks[0]), self.mlp_extractor.forward_critic(trunks[-1])
         distribution = self._get_action_dist_from_latent(latent_pi)
         return self.value_net(latent_vf), distribution.log_prob(actions), distribution.entropy()
@@ -362,7 +394,12 @@ class MemoActorCriticPolicy(ActorCriticPolicy):
         states = []
         for core, memory_in, extractor in self._memory_paths():
             x = self._row_tokens(obs, memory_in, extractor)
-            states.append(core.forward_trials(x, lengths, segment_length=core.config.l_seg, return_state=True)[1])
+            inner = self._inner_starts(obs)
+            states.append(
+                core.forward_trials(
+                    x, lengths, inner_episode_starts=inner, segment_length=core.config.l_seg, return_state=True
+                )[1]
+            )
         return MemoStates(states[0], states[1] if len(states) > 1 else None)
 
 
