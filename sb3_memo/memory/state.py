@@ -239,17 +239,30 @@ class CacheKV:
     :param slots: ``(b, q)`` slot of each new token.
     :param attend_len: Number of leading slots to attend to.
     :param rows: Env indices this call covers (``None``: all envs).
+    :param row_index: ``(b, q)`` env of each new token; pass it to share one index across layers.
     """
 
-    def __init__(self, state: MemoState, layer: int, slots: th.Tensor, attend_len: int, rows: th.Tensor | None = None) -> None:
+    def __init__(
+        self,
+        state: MemoState,
+        layer: int,
+        slots: th.Tensor,
+        attend_len: int,
+        rows: th.Tensor | None = None,
+        row_index: th.Tensor | None = None,
+    ) -> None:
         self.state, self.layer, self.slots, self.attend_len, self.rows = state, layer, slots, attend_len, rows
+        self.row_index = row_index if row_index is not None else self.row_index_for(state, slots, rows)
+
+    @staticmethod
+    def row_index_for(state: MemoState, slots: th.Tensor, rows: th.Tensor | None = None) -> th.Tensor:
+        rows = rows if rows is not None else th.arange(state.batch_size, device=state.device)
+        return rows[:, None].expand_as(slots)
 
     def extend(self, k: th.Tensor, v: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
         cache_k, cache_v = self.state.k[self.layer], self.state.v[self.layer]  # (B, H, slots, hd)
-        rows = self.rows if self.rows is not None else th.arange(cache_k.shape[0], device=cache_k.device)
-        b = rows[:, None].expand_as(self.slots)
-        cache_k[b, :, self.slots] = k.transpose(1, 2).to(cache_k.dtype)  # indexed view is (b, q, H, hd)
-        cache_v[b, :, self.slots] = v.transpose(1, 2).to(cache_v.dtype)
+        cache_k[self.row_index, :, self.slots] = k.transpose(1, 2).to(cache_k.dtype)  # indexed view is (b, q, H, hd)
+        cache_v[self.row_index, :, self.slots] = v.transpose(1, 2).to(cache_v.dtype)
         if self.rows is None:
             return cache_k[:, :, : self.attend_len].to(k.dtype), cache_v[:, :, : self.attend_len].to(v.dtype)
-        return cache_k[rows, :, : self.attend_len].to(k.dtype), cache_v[rows, :, : self.attend_len].to(v.dtype)
+        return cache_k[self.rows, :, : self.attend_len].to(k.dtype), cache_v[self.rows, :, : self.attend_len].to(v.dtype)

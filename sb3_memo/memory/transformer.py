@@ -170,7 +170,6 @@ class MemoTransformer(nn.Module):
         cfg = self.config
         if episode_start is not None:
             state.reset(episode_start)
-        ar_rows = th.arange(state.batch_size, device=state.device)
         if state.slot_episode is not None and inner_episode_start is not None:
             state.episode += inner_episode_start.to(state.device).long()
         S = state.seg_capacity
@@ -188,9 +187,11 @@ class MemoTransformer(nn.Module):
             attend_len = int(held.max())
             valid = th.arange(attend_len, device=state.device) < held[:, None]
         if state.slot_episode is not None:
-            state.slot_episode[ar_rows, slot] = state.episode
+            state.slot_episode[th.arange(state.batch_size, device=state.device), slot] = state.episode
             valid = valid & (state.slot_episode[:, :attend_len] == state.episode[:, None])
-        kvs: list[KVSource] = [CacheKV(state, i, slot[:, None], attend_len) for i in range(cfg.n_layers)]
+        slots = slot[:, None]
+        row_index = CacheKV.row_index_for(state, slots)
+        kvs: list[KVSource] = [CacheKV(state, i, slots, attend_len, row_index=row_index) for i in range(cfg.n_layers)]
         y = self._run(x[:, None], positions[:, None], valid[:, None, None, :], kvs)[:, 0]
 
         state.trial_step += 1
@@ -222,7 +223,8 @@ class MemoTransformer(nn.Module):
         mask = held[:, None, None, :] | scratch[None, None]
         slots = (l_seg + qk).expand(b, l_sum)
         query_pos = (self._base_position(n) + l_seg)[:, None] + qk
-        kvs: list[KVSource] = [CacheKV(state, i, slots, attend_len, sub_rows) for i in range(cfg.n_layers)]
+        row_index = CacheKV.row_index_for(state, slots, rows)
+        kvs: list[KVSource] = [CacheKV(state, i, slots, attend_len, sub_rows, row_index) for i in range(cfg.n_layers)]
         summaries = self._run(self.summary_queries.expand(b, l_sum, -1), query_pos, mask, kvs)
 
         # 2. Their memory KV: the queries' own KV (direct_kv ablation) or a re-encoding pass. The
@@ -235,7 +237,7 @@ class MemoTransformer(nn.Module):
                 enc_len, mem_held = S, th.zeros(b, S, dtype=th.bool, device=dev)
             enc_mask = mem_held[:, None, None, :] | scratch[None, None, :, :enc_len]
             enc_pos = (n * l_sum)[:, None] + qk if cfg.variant == "memo" else qk.expand(b, l_sum)
-            enc_kvs: list[KVSource] = [CacheKV(state, i, slots, enc_len, sub_rows) for i in range(cfg.n_layers)]
+            enc_kvs: list[KVSource] = [CacheKV(state, i, slots, enc_len, sub_rows, row_index) for i in range(cfg.n_layers)]
             self._run(summaries, enc_pos, enc_mask, enc_kvs)
         new_k = [state.k[i][rows, :, l_seg:S] for i in range(cfg.n_layers)]  # (b, H, l_sum, hd) copies
         new_v = [state.v[i][rows, :, l_seg:S] for i in range(cfg.n_layers)]
