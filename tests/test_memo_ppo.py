@@ -128,8 +128,8 @@ def test_dict_obs(policy_kwargs):
         "MultiInputPolicy", env, n_steps=32, batch_size=32, seed=0, policy_kwargs={**tiny_kwargs(), **policy_kwargs}
     )
     model.learn(total_timesteps=64)
-    mean, _ = evaluate_policy(model, env, n_eval_episodes=3, warn=False)
-    assert mean > 0
+    rewards, lengths = evaluate_policy(model, env, n_eval_episodes=3, warn=False, return_episode_rewards=True)
+    assert len(rewards) == 3 and rewards == [float(n) for n in lengths]  # CartPole pays 1 per step
 
 
 def test_multi_dimensional_box_action_space():

@@ -26,11 +26,6 @@ class MemoStates(NamedTuple):
     def select(self, indices) -> MemoStates:
         return MemoStates(self.pi.select(indices), None if self.vf is None else self.vf.select(indices))
 
-    def reset(self, mask: th.Tensor) -> None:
-        for s in self:
-            if s is not None:
-                s.reset(mask)
-
     def clone(self) -> MemoStates:
         return MemoStates(self.pi.clone(), None if self.vf is None else self.vf.clone())
 

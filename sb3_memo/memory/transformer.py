@@ -107,9 +107,6 @@ class MemoTransformer(nn.Module):
             if module.bias is not None:
                 nn.init.zeros_(module.bias)
 
-    def num_params(self) -> int:
-        return sum(p.numel() for p in self.parameters())
-
     def initial_state(self, batch_size: int, device: th.device | str | None = None, max_steps: int | None = None) -> MemoState:
         """
         An empty :class:`MemoState` for ``batch_size`` envs.
