@@ -28,7 +28,7 @@ from typing import Any
 import optuna
 from torch import nn
 
-CONFIG_DIR = Path(__file__).resolve().parent.parent / "zoo_configs"
+CONFIG_DIR = Path(__file__).resolve().parent / "zoo_configs"  # shipped in the wheel; ./zoo_configs links here
 MEMO_ALGOS: dict[str, tuple[str, ...]] = {
     # algo name -> memory variants its Optuna sampler may pick (the first one when it has no choice)
     "memo_ppo": ("memo", "rmt", "fct"),
