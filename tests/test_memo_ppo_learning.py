@@ -75,10 +75,13 @@ def test_cartpole_no_vel_reaches_450():
     """
     The zoo's tuned ppo_lstm budget (100k steps, 8 envs, VecNormalize) must reach a mean eval reward of 450.
 
-    Status (2026-12-14): fails. With the zoo's learning rate 1e-3 MemoPPO ended at 38.8 after 100k
-    steps (167 s); with 3e-4 (below) at 146.9 (142 s). Tuning is open work (see the MemoPPO docs page).
+    Settings: zoo_configs/memo_ppo.yml's CartPoleNoVel-v1 entry (the zoo's PPO settings, Tanh, ``train_prefix="no_grad"``,
+    learning rate ``lin_5e-4``). Measured 2026-12-14 on the 2-core CPU: 497.8 at seed 0 (this test, 340 s with another
+    run sharing the machine); the same settings gave 281.9 at seed 1 and 253.3 at seed 2, so the target is not met
+    robustly yet (see the MemoPPO docs page).
     """
     import rl_zoo3.import_envs  # noqa: F401  (registers CartPoleNoVel-v1)
+    from stable_baselines3.common.utils import LinearSchedule
 
     env = VecNormalize(make_vec_env("CartPoleNoVel-v1", n_envs=8, seed=0), norm_reward=False)
     model = MemoPPO(
@@ -89,8 +92,10 @@ def test_cartpole_no_vel_reaches_450():
         gae_lambda=0.8,
         gamma=0.98,
         n_epochs=20,
-        learning_rate=3e-4,
-        train_prefix="state",
+        ent_coef=0.0,
+        learning_rate=LinearSchedule(5e-4, 0.0, 1.0),
+        clip_range=LinearSchedule(0.2, 0.0, 1.0),
+        train_prefix="no_grad",
         seed=0,
         policy_kwargs=dict(
             ortho_init=False,

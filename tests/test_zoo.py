@@ -23,7 +23,8 @@ TINY = [
     "n_epochs:1",
     "policy_kwargs:dict(net_arch=[16],memory_kwargs=dict(d_model=16,n_layers=1,n_heads=2,d_ff=32,l_seg=8,l_sum=2))",
 ]
-MATCHED_KEYS = ("n_timesteps", "n_envs", "n_steps", "batch_size", "n_epochs", "gamma", "gae_lambda", "learning_rate")
+# The learning rate is tuned per algorithm (it is not a budget), so it is not matched.
+MATCHED_KEYS = ("n_timesteps", "n_envs", "n_steps", "batch_size", "n_epochs", "gamma", "gae_lambda")
 MATCHED_KEYS += ("clip_range", "ent_coef", "normalize", "use_sde", "sde_sample_freq")
 
 

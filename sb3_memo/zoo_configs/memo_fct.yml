@@ -21,10 +21,10 @@ CartPoleNoVel-v1:
   gamma: 0.98
   n_epochs: 20
   ent_coef: 0.0
-  learning_rate: lin_0.001
+  learning_rate: lin_5e-4
   clip_range: lin_0.2
-  train_prefix: state
-  policy_kwargs: "dict(ortho_init=False, activation_fn=nn.ReLU, net_arch=dict(pi=[64], vf=[64]),
+  train_prefix: no_grad
+  policy_kwargs: "dict(ortho_init=False, net_arch=dict(pi=[64], vf=[64]),
                        memory_kwargs=dict(variant='fct', d_model=64, n_layers=1, n_heads=4, d_ff=128, l_seg=16, l_sum=2))"
 
 # As memo_ppo.yml's PendulumNoVel-v1 entry, with variant 'fct'. Not tuned yet.

@@ -3,8 +3,8 @@
 # memo_fct.yml and memo_rmt.yml hold the same entries with `variant: fct` / `variant: rmt` (the paper's
 # full-context transformer and RMT baselines, registered as the algos memo_fct and memo_rmt); tests/test_zoo.py
 # checks that they differ from this file only there. Matched budgets: every entry shares n_timesteps, n_envs,
-# n_steps, batch_size, n_epochs, gamma, gae_lambda, learning_rate, clip_range, ent_coef and normalize with
-# ppo_lstm.yml. The trunk is a 1-layer d_model=64 transformer (about 33k parameters, against about 35k for the
+# n_steps, batch_size, n_epochs, gamma, gae_lambda, clip_range, ent_coef and normalize with ppo_lstm.yml. The
+# learning rate is each algorithm's own (a tuned setting, not a budget; the CartPoleNoVel entries differ). The trunk is a 1-layer d_model=64 transformer (about 33k parameters, against about 35k for the
 # LSTM 64 with its critic LSTM).
 #
 # Memory keys (policy_kwargs.memory_kwargs, see sb3_memo.memory.MemoConfig): variant, d_model, n_layers, n_heads,
@@ -23,10 +23,12 @@ default:
   n_timesteps: !!float 1e6
   policy: 'MlpPolicy'
 
-# Not tuned yet; starting point: the zoo's tuned ppo_lstm entry (PPO settings) and the slow learning check
-# tests/test_memo_ppo_learning.py::test_cartpole_no_vel_reaches_450 (memory sizes: l_seg 16, l_sum 2).
-# The learning rate and clip range follow ppo_lstm's linear schedules for matching. 100k steps;
-# speed here: 344 env-steps/s, so ~5 min (estimate).
+# Tuned by hand on this machine (2026-12-14, seed 0, 100k steps, final mean eval reward over 10 episodes):
+# train_prefix state with lr 1e-3: 38.8; 3e-4: 146.9; lin_3e-4: 177.0; lin_5e-4: 279.2; train_prefix grad with
+# lin_1e-3: 91.8 (collapsed after 253 at 61k); lin_5e-4: 406.2; no_grad with lin_5e-4 (this entry): 497.8 at seed 0,
+# 281.9 at seed 1, 253.3 at seed 2. The rest is the zoo's tuned ppo_lstm entry, but with SB3's default Tanh (the
+# runs above used it). A fresh prefix (no_grad or grad) beats the stored acting state here: the policy needs the
+# previous step's keys, which go stale within the 20 epochs of one update (a hypothesis, not tested alone). 100k steps, 311-340 s per run with 2 runs sharing the 2 cores.
 CartPoleNoVel-v1:
   normalize: True
   n_envs: 8
@@ -38,10 +40,10 @@ CartPoleNoVel-v1:
   gamma: 0.98
   n_epochs: 20
   ent_coef: 0.0
-  learning_rate: lin_0.001
+  learning_rate: lin_5e-4
   clip_range: lin_0.2
-  train_prefix: state
-  policy_kwargs: "dict(ortho_init=False, activation_fn=nn.ReLU, net_arch=dict(pi=[64], vf=[64]),
+  train_prefix: no_grad
+  policy_kwargs: "dict(ortho_init=False, net_arch=dict(pi=[64], vf=[64]),
                        memory_kwargs=dict(variant='memo', d_model=64, n_layers=1, n_heads=4, d_ff=128, l_seg=16, l_sum=2))"
 
 # Not tuned yet; starting point: the zoo's tuned ppo_lstm entry (PPO settings, gSDE). One shared memory trunk

@@ -1,7 +1,7 @@
 # Stock sb3-contrib RecurrentPPO ("ppo_lstm" in rl-zoo3) on sb3-memo's benchmarks, matched to memo_ppo.yml.
 #
 # Matched budgets: for every env, ppo_lstm.yml, memo_ppo.yml, memo_fct.yml and memo_rmt.yml share n_timesteps,
-# n_envs, n_steps, batch_size, n_epochs, gamma, gae_lambda, learning_rate, clip_range, ent_coef and normalize
+# n_envs, n_steps, batch_size, n_epochs, gamma, gae_lambda, clip_range, ent_coef and normalize
 # (tests/test_zoo.py checks it). Only the policy differs: a 64-unit LSTM with a separate critic LSTM here
 # (about 35k trunk parameters), a 1-layer d_model=64 transformer there (about 33k).
 #
