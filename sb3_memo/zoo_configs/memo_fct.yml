@@ -50,7 +50,7 @@ PendulumNoVel-v1:
 # As memo_ppo.yml's sb3_memo/TMaze50-v0 entry, with variant 'fct'. Not tuned yet.
 sb3_memo/TMaze50-v0: &tmaze
   n_envs: 8
-  n_timesteps: !!float 2e5
+  n_timesteps: !!float 5e5
   policy: 'MlpPolicy'
   n_steps: 128
   batch_size: 128

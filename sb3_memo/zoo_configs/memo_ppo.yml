@@ -72,10 +72,11 @@ PendulumNoVel-v1:
 # Passive T-Maze, corridor 50. Not tuned yet; PPO settings as ppo_lstm.yml's TMaze50 entry. train_prefix "grad"
 # (the paper's recipe): the loss at the junction reaches the summary written from the clue at step 0 through every
 # summary in between, whatever rollout the clue was in. l_seg 16, l_sum 2: 3 summaries before the junction.
-# Budget 2e5 steps (estimate); speed not measured (TMaze200's 754 env-steps/s would give ~4 min).
+# Not searched; one scouting run (seed 0, SB3's default Tanh) reached eval return 1.0 at 26k steps (22 s). The
+# 5e5 budget is for RecurrentPPO, which had not learned by 80k steps (eval 0.52); --quick trains 50k.
 sb3_memo/TMaze50-v0: &tmaze
   n_envs: 8
-  n_timesteps: !!float 2e5
+  n_timesteps: !!float 5e5
   policy: 'MlpPolicy'
   n_steps: 128
   batch_size: 128

@@ -63,10 +63,11 @@ PendulumNoVel-v1:
                        net_arch=dict(pi=[64], vf=[64]))"
 
 # Passive T-Maze, corridor 50 (51-step episodes). Not tuned yet; starting point: the zoo's recurrent recipe with
-# n_steps = batch_size = 128 >= 2 x 51. Budget 2e5 steps (estimate); speed not measured.
+# n_steps = batch_size = 128 >= 2 x 51. Budget 5e5 steps: a scouting run (seed 0, Tanh) was still at chance (eval
+# 0.52) after 80k steps (229 s).
 sb3_memo/TMaze50-v0: &tmaze
   n_envs: 8
-  n_timesteps: !!float 2e5
+  n_timesteps: !!float 5e5
   policy: 'MlpLstmPolicy'
   n_steps: 128
   batch_size: 128
