@@ -28,7 +28,9 @@ default:
 # lin_1e-3: 91.8 (collapsed after 253 at 61k); lin_5e-4: 406.2; no_grad with lin_5e-4 (this entry): 497.8 at seed 0,
 # 281.9 at seed 1, 253.3 at seed 2. The rest is the zoo's tuned ppo_lstm entry, but with SB3's default Tanh (the
 # runs above used it). A fresh prefix (no_grad or grad) beats the stored acting state here: the policy needs the
-# previous step's keys, which go stale within the 20 epochs of one update (a hypothesis, not tested alone). 100k steps, 311-340 s per run with 2 runs sharing the 2 cores.
+# previous step's keys, which go stale within the 20 epochs of one update (a hypothesis, not tested alone).
+# `sb3-memo compare` (3 seeds, 100k, 2026-12-14): final 310 +- 135; 428 +- 80 s per run (249 env-steps/s, 2 runs
+# sharing the 2 cores).
 CartPoleNoVel-v1:
   normalize: True
   n_envs: 8
@@ -74,6 +76,7 @@ PendulumNoVel-v1:
 # summary in between, whatever rollout the clue was in. l_seg 16, l_sum 2: 3 summaries before the junction.
 # Not searched; one scouting run (seed 0, SB3's default Tanh) reached eval return 1.0 at 26k steps (22 s). The
 # 5e5 budget is for RecurrentPPO, which had not learned by 80k steps (eval 0.52); --quick trains 50k.
+# `sb3-memo compare --quick` (3 seeds, 50k, ReLU as below): 1.0 in all 3 seeds from 25k on; 51 s per run.
 sb3_memo/TMaze50-v0: &tmaze
   n_envs: 8
   n_timesteps: !!float 5e5
@@ -90,9 +93,10 @@ sb3_memo/TMaze50-v0: &tmaze
   policy_kwargs: "dict(ortho_init=False, activation_fn=nn.ReLU, net_arch=dict(pi=[64], vf=[64]),
                        memory_kwargs=dict(variant='memo', d_model=64, n_layers=1, n_heads=4, d_ff=128, l_seg=16, l_sum=2))"
 
-# Corridor 200. Not tuned yet; as TMaze50 with n_steps = batch_size = 512, l_seg 32, l_sum 4 (6 summaries,
-# 24 memory tokens before the junction). Budget 5e5 steps (estimate);
-# speed here: 754 env-steps/s, so ~11 min (estimate).
+# Corridor 200. Not tuned; as TMaze50 with n_steps = batch_size = 512, l_seg 32, l_sum 4 (6 summaries,
+# 24 memory tokens before the junction). Measured with `sb3-memo compare` (3 seeds, 5e5 steps, 2026-12-14): one
+# seed solved it (eval 1.0 from 375k on, with one dip), two stayed at chance; 304-456 s per run (1130-1700
+# env-steps/s, 2 runs sharing the 2 cores).
 sb3_memo/TMaze200-v0:
   <<: *tmaze
   n_timesteps: !!float 5e5

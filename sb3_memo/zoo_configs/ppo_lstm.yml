@@ -24,7 +24,8 @@ default:
   policy: 'MlpLstmPolicy'
 
 # The zoo's tuned entry, unchanged (rl-zoo3 hyperparams/ppo_lstm.yml; zoo benchmark: 500 +- 0 at 100k steps).
-# Here: not re-tuned. 100k steps; speed here: 215 env-steps/s, so ~8 min (estimate).
+# Here: not re-tuned. `sb3-memo compare` (3 seeds, 100k, 2026-12-14): final 414 +- 121 (243, 500, 500); 198 +- 33 s
+# per run (549 env-steps/s, 2 runs sharing the 2 cores).
 CartPoleNoVel-v1:
   normalize: True
   n_envs: 8
@@ -64,7 +65,7 @@ PendulumNoVel-v1:
 
 # Passive T-Maze, corridor 50 (51-step episodes). Not tuned yet; starting point: the zoo's recurrent recipe with
 # n_steps = batch_size = 128 >= 2 x 51. Budget 5e5 steps: a scouting run (seed 0, Tanh) was still at chance (eval
-# 0.52) after 80k steps (229 s).
+# 0.52) after 80k steps (229 s); `sb3-memo compare --quick` (3 seeds, 50k): 0.48 +- 0.05, 173 s per run.
 sb3_memo/TMaze50-v0: &tmaze
   n_envs: 8
   n_timesteps: !!float 5e5
