@@ -60,8 +60,7 @@ class RMSNorm(nn.Module):
         self.weight = nn.Parameter(th.ones(dim))
 
     def forward(self, x: th.Tensor) -> th.Tensor:
-        # Written out: on CPU, F.rms_norm's composite kernel made a training step about 20 % slower.
-        return x * th.rsqrt(x.pow(2).mean(-1, keepdim=True) + self.eps) * self.weight
+        return F.rms_norm(x, (x.shape[-1],), self.weight, self.eps)
 
 
 def rope_angles(positions: th.Tensor, head_dim: int, base: float) -> tuple[th.Tensor, th.Tensor]:
