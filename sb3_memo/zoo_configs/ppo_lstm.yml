@@ -82,7 +82,8 @@ sb3_memo/TMaze50-v0: &tmaze
                        net_arch=dict(pi=[64], vf=[64]))"
 
 # Corridor 200 (201-step episodes). Not tuned yet; as TMaze50 with n_steps = batch_size = 512 >= 2 x 201.
-# Budget 5e5 steps (estimate); speed here: 218 env-steps/s, so ~38 min (estimate).
+# Budget 5e5 steps. `sb3-memo compare` (3 seeds, 2026-12-14): eval 0.45 +- 0 at the end (chance), 1610-1870 s per
+# run (270-314 env-steps/s, 2 runs sharing the 2 cores).
 sb3_memo/TMaze200-v0:
   <<: *tmaze
   n_timesteps: !!float 5e5
