@@ -23,7 +23,8 @@ default:
   n_timesteps: !!float 1e6
   policy: 'MlpPolicy'
 
-# Tuned by hand on this machine (2026-12-14, seed 0, 100k steps, final mean eval reward over 10 episodes):
+# Tuned by hand on this machine (2026-12-14, seed 0, 100k steps, final mean eval reward over 10 episodes; learn()
+# was called in 10k chunks, so the lin_ schedules restarted each chunk, see docs/guide/memo_ppo.md):
 # train_prefix state with lr 1e-3: 38.8; 3e-4: 146.9; lin_3e-4: 177.0; lin_5e-4: 279.2; train_prefix grad with
 # lin_1e-3: 91.8 (collapsed after 253 at 61k); lin_5e-4: 406.2; no_grad with lin_5e-4 (this entry): 497.8 at seed 0,
 # 281.9 at seed 1, 253.3 at seed 2. The rest is the zoo's tuned ppo_lstm entry, but with SB3's default Tanh (the
