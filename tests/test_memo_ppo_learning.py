@@ -76,9 +76,9 @@ def test_cartpole_no_vel_reaches_450():
     The zoo's tuned ppo_lstm budget (100k steps, 8 envs, VecNormalize) must reach a mean eval reward of 450.
 
     Settings: zoo_configs/memo_ppo.yml's CartPoleNoVel-v1 entry (the zoo's PPO settings, Tanh, ``train_prefix="no_grad"``,
-    learning rate ``lin_5e-4``). Measured 2026-12-14 on the 2-core CPU: 497.8 at seed 0 (this test, 340 s with another
-    run sharing the machine); the same settings gave 281.9 at seed 1 and 253.3 at seed 2, so the target is not met
-    robustly yet (see the MemoPPO docs page).
+    learning rate ``lin_5e-4``), with ``norm_reward=False``. Status (2026-12-14): fails, 115.8 at seed 0 (200 s on the
+    quiet 2-core CPU). The same entry through ``sb3-memo compare`` (zoo VecNormalize, 3 seeds) ended at 500, 208 and
+    221 (see the MemoPPO docs page).
     """
     import rl_zoo3.import_envs  # noqa: F401  (registers CartPoleNoVel-v1)
     from stable_baselines3.common.utils import LinearSchedule
