@@ -27,9 +27,10 @@ default:
 # was called in 10k chunks, so the lin_ schedules restarted each chunk, see docs/guide/memo_ppo.md):
 # train_prefix state with lr 1e-3: 38.8; 3e-4: 146.9; lin_3e-4: 177.0; lin_5e-4: 279.2; train_prefix grad with
 # lin_1e-3: 91.8 (collapsed after 253 at 61k); lin_5e-4: 406.2; no_grad with lin_5e-4 (this entry): 497.8 at seed 0,
-# 281.9 at seed 1, 253.3 at seed 2. The rest is the zoo's tuned ppo_lstm entry, but with SB3's default Tanh (the
-# runs above used it). A fresh prefix (no_grad or grad) beats the stored acting state here: the policy needs the
-# previous step's keys, which go stale within the 20 epochs of one update (a hypothesis, not tested alone).
+# 281.9 at seed 1, 253.3 at seed 2 (as one learn(100_000), the slow test: 115.8 at seed 0). The rest is the zoo's
+# tuned ppo_lstm entry, but with SB3's default Tanh (the runs above used it). In these runs a fresh prefix (no_grad
+# or grad) did better than the stored acting state; my guess, not tested alone, is that the previous step's keys go
+# stale within the 20 epochs of one update.
 # `sb3-memo compare` (3 seeds, 100k, 2026-12-14): final 310 +- 135; 428 +- 80 s per run (249 env-steps/s, 2 runs
 # sharing the 2 cores).
 CartPoleNoVel-v1:
