@@ -23,13 +23,19 @@ TINY = [
     "n_epochs:1",
     "policy_kwargs:dict(net_arch=[16],memory_kwargs=dict(d_model=16,n_layers=1,n_heads=2,d_ff=32,l_seg=8,l_sum=2))",
 ]
-# The learning rate is tuned per algorithm (it is not a budget), so it is not matched.
+# Budgets are matched; tuned settings (the learning rate, reward normalisation) are each algorithm's own.
 MATCHED_KEYS = ("n_timesteps", "n_envs", "n_steps", "batch_size", "n_epochs", "gamma", "gae_lambda")
-MATCHED_KEYS += ("clip_range", "ent_coef", "normalize", "use_sde", "sde_sample_freq")
+MATCHED_KEYS += ("clip_range", "ent_coef", "use_sde", "sde_sample_freq")
 
 
 def load(algo: str) -> dict:
     return yaml.safe_load((zoo.CONFIG_DIR / f"{algo}.yml").read_text())
+
+
+def normalizes_observations(entry: dict) -> bool:
+    """What the zoo does with an entry's ``normalize``: ``True``, or a string of VecNormalize kwargs."""
+    normalize = entry.get("normalize", False)
+    return eval(normalize).get("norm_obs", True) if isinstance(normalize, str) else bool(normalize)
 
 
 def memory_kwargs(entry: dict) -> dict:
@@ -79,6 +85,7 @@ def test_memo_configs_are_valid_and_matched_to_ppo_lstm(algo):
         assert env_id in gym.envs.registry or env_id.endswith("NoVel-v1"), env_id
         for key in MATCHED_KEYS:
             assert entry.get(key) == lstm[env_id].get(key), (env_id, key)
+        assert normalizes_observations(entry) == normalizes_observations(lstm[env_id]), env_id
         MemoConfig(**memory_kwargs(entry))  # validates sizes, l_seg / l_sum, variant options
 
 

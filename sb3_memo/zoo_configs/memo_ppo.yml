@@ -3,9 +3,10 @@
 # memo_fct.yml and memo_rmt.yml hold the same entries with `variant: fct` / `variant: rmt` (the paper's
 # full-context transformer and RMT baselines, registered as the algos memo_fct and memo_rmt); tests/test_zoo.py
 # checks that they differ from this file only there. Matched budgets: every entry shares n_timesteps, n_envs,
-# n_steps, batch_size, n_epochs, gamma, gae_lambda, clip_range, ent_coef and normalize with ppo_lstm.yml. The
-# learning rate is each algorithm's own (a tuned setting, not a budget; the CartPoleNoVel entries differ). The trunk is a 1-layer d_model=64 transformer (about 33k parameters, against about 35k for the
-# LSTM 64 with its critic LSTM).
+# n_steps, batch_size, n_epochs, gamma, gae_lambda, clip_range, ent_coef and observation normalisation with
+# ppo_lstm.yml. The learning rate and reward normalisation are each algorithm's own (tuned settings, not budgets;
+# the CartPoleNoVel entries differ). The trunk is a 1-layer d_model=64 transformer (about 33k parameters, against about 35k for the
+# LSTM 64 with its critic LSTM); the CartPoleNoVel entry gives the critic its own core, so about 66k there.
 #
 # Memory keys (policy_kwargs.memory_kwargs, see sb3_memo.memory.MemoConfig): variant, d_model, n_layers, n_heads,
 # d_ff, l_seg (a summary every l_seg steps), l_sum (summary tokens), seg_jitter, dropout, stream_window (streaming
@@ -23,18 +24,16 @@ default:
   n_timesteps: !!float 1e6
   policy: 'MlpPolicy'
 
-# Tuned by hand on this machine (2026-12-14, seed 0, 100k steps, final mean eval reward over 10 episodes; learn()
-# was called in 10k chunks, so the lin_ schedules restarted each chunk, see docs/guide/memo_ppo.md):
-# train_prefix state with lr 1e-3: 38.8; 3e-4: 146.9; lin_3e-4: 177.0; lin_5e-4: 279.2; train_prefix grad with
-# lin_1e-3: 91.8 (collapsed after 253 at 61k); lin_5e-4: 406.2; no_grad with lin_5e-4 (this entry): 497.8 at seed 0,
-# 281.9 at seed 1, 253.3 at seed 2 (as one learn(100_000), the slow test: 115.8 at seed 0). The rest is the zoo's
-# tuned ppo_lstm entry, but with SB3's default Tanh (the runs above used it). In these runs a fresh prefix (no_grad
-# or grad) did better than the stored acting state; my guess, not tested alone, is that the previous step's keys go
-# stale within the 20 epochs of one update.
-# `sb3-memo compare` (3 seeds, 100k, 2026-12-14): final 310 +- 135; 428 +- 80 s per run (249 env-steps/s, 2 runs
-# sharing the 2 cores).
+# Tuned by hand on this machine (2026-12-14, one learn(100_000) per run, 10 deterministic eval episodes; the
+# sweep is in docs/guide/memo_ppo.md, "Learning checks"). The zoo's tuned ppo_lstm entry with SB3's default Tanh,
+# train_prefix no_grad, lr lin_5e-4 (above 5e-4 the transformer was unstable), and a separate critic core
+# (shared_memory=False, as the zoo's enable_critic_lstm=True): with a shared trunk this reached 115.8 at seed 0;
+# with the critic's own core, best evaluations of 500, 500 and 496 at seeds 0/1/2 (650-730 s per run, 2 runs
+# sharing the 2 cores). The slow test (tests/test_memo_ppo_learning.py) checks the best evaluation every 10k
+# steps reaches 450: it does (498 at 50k, 500 at 90k; 243 at the end: the policy oscillates).
+# `sb3-memo compare` (3 seeds, 100k, 2026-12-14): see docs/guide/compare.md.
 CartPoleNoVel-v1:
-  normalize: True
+  normalize: "{'norm_obs': True, 'norm_reward': False}"
   n_envs: 8
   n_timesteps: !!float 1e5
   policy: 'MlpPolicy'

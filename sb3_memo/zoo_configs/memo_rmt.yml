@@ -11,7 +11,7 @@ default:
 
 # As memo_ppo.yml's CartPoleNoVel-v1 entry, with variant 'rmt'. Not tuned yet.
 CartPoleNoVel-v1:
-  normalize: True
+  normalize: "{'norm_obs': True, 'norm_reward': False}"
   n_envs: 8
   n_timesteps: !!float 1e5
   policy: 'MlpPolicy'

@@ -1,9 +1,10 @@
 # Stock sb3-contrib RecurrentPPO ("ppo_lstm" in rl-zoo3) on sb3-memo's benchmarks, matched to memo_ppo.yml.
 #
 # Matched budgets: for every env, ppo_lstm.yml, memo_ppo.yml, memo_fct.yml and memo_rmt.yml share n_timesteps,
-# n_envs, n_steps, batch_size, n_epochs, gamma, gae_lambda, clip_range, ent_coef and normalize
-# (tests/test_zoo.py checks it). Only the policy differs: a 64-unit LSTM with a separate critic LSTM here
-# (about 35k trunk parameters), a 1-layer d_model=64 transformer there (about 33k).
+# n_envs, n_steps, batch_size, n_epochs, gamma, gae_lambda, clip_range, ent_coef and observation normalisation
+# (tests/test_zoo.py checks it). Besides the policy (a 64-unit LSTM with a separate critic LSTM here, about 35k
+# trunk parameters; a 1-layer d_model=64 transformer there, about 33k), only tuned settings may differ: the
+# learning rate and reward normalisation (memo_ppo.yml's CartPoleNoVel entry changes both).
 #
 # Fairness to RecurrentPPO: it back-propagates only inside one rollout (n_steps per env) and inside one minibatch
 # (batch_size transitions, cut into sequences), starting from stored LSTM states. So on the memory tasks n_steps and
