@@ -80,7 +80,8 @@ def test_cartpole_no_vel_reaches_450(tmp_path):
     steps (10 deterministic episodes on a separate env with the synced normalisation), and its best mean must be
     >= 450. Settings: zoo_configs/memo_ppo.yml's CartPoleNoVel-v1 entry (the zoo's PPO settings, Tanh,
     ``train_prefix="no_grad"``, learning rate ``lin_5e-4``, a separate critic core like the zoo's
-    ``enable_critic_lstm=True``). Measured results and run times: the MemoPPO docs page ("Learning checks").
+    ``enable_critic_lstm=True``, ``VecNormalize`` without reward normalisation). Measured results and run times:
+    the MemoPPO docs page ("Learning checks").
     """
     import rl_zoo3.import_envs  # noqa: F401  (registers CartPoleNoVel-v1)
     from stable_baselines3.common.callbacks import EvalCallback

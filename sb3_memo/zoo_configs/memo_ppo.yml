@@ -31,7 +31,9 @@ default:
 # with the critic's own core, best evaluations of 500, 500 and 496 at seeds 0/1/2 (650-730 s per run, 2 runs
 # sharing the 2 cores). The slow test (tests/test_memo_ppo_learning.py) checks the best evaluation every 10k
 # steps reaches 450: it does (498 at 50k, 500 at 90k; 243 at the end: the policy oscillates).
-# `sb3-memo compare` (3 seeds, 100k, 2026-12-14): see docs/guide/compare.md.
+# Rewards are not normalised: with the zoo's default VecNormalize (rewards too) two seeds peaked at 385 and 351.
+# `sb3-memo compare` (3 seeds, 100k, 2026-12-14): final 412 +- 123 (238, 498, 500), 475 reached at 83k steps;
+# 618 +- 43 s per run (166 env-steps/s, 2 runs sharing the 2 cores).
 CartPoleNoVel-v1:
   normalize: "{'norm_obs': True, 'norm_reward': False}"
   n_envs: 8
