@@ -28,7 +28,7 @@ default:
 # sweep is in docs/guide/memo_ppo.md, "Learning checks"). The zoo's tuned ppo_lstm entry with SB3's default Tanh,
 # train_prefix no_grad, lr lin_5e-4 (above 5e-4 the transformer was unstable), and a separate critic core
 # (shared_memory=False, as the zoo's enable_critic_lstm=True): with a shared trunk this reached 115.8 at seed 0;
-# with the critic's own core, best evaluations of 500, 500 and 496 at seeds 0/1/2 (650-730 s per run, 2 runs
+# with the critic's own core, best evaluations of 500, 500 and 496 at seeds 0/1/2 (645-726 s per run, 2 runs
 # sharing the 2 cores). The slow test (tests/test_memo_ppo_learning.py) checks the best evaluation every 10k
 # steps reaches 450: it does (498 at 50k, 500 at 90k; 243 at the end: the policy oscillates).
 # Rewards are not normalised: with the zoo's default VecNormalize (rewards too) two seeds peaked at 385 and 351.

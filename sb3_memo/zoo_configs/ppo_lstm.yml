@@ -25,8 +25,8 @@ default:
   policy: 'MlpLstmPolicy'
 
 # The zoo's tuned entry, unchanged (rl-zoo3 hyperparams/ppo_lstm.yml; zoo benchmark: 500 +- 0 at 100k steps).
-# Here: not re-tuned. `sb3-memo compare` (3 seeds, 100k, 2026-12-14): final 414 +- 121 (243, 500, 500); 198 +- 33 s
-# per run (549 env-steps/s, 2 runs sharing the 2 cores).
+# Here: not re-tuned. `sb3-memo compare` (3 seeds, 100k, 2026-12-14, twice): final 414 +- 121 (243, 500, 500) both
+# times; 150 +- 13 s per run in the later run (718 env-steps/s, 2 runs sharing the 2 cores; 198 s in the earlier).
 CartPoleNoVel-v1:
   normalize: True
   n_envs: 8
