@@ -1,10 +1,10 @@
 """
 ``sb3-memo bench throughput``: ``learn()`` env-steps/s of MemoPPO against stock RecurrentPPO.
 
-Both algorithms run the same workloads in one process, one after the other, with the same PPO
-settings, so their ratio is measured side by side (this machine is noisy: compare ratios, not
-absolute numbers across runs). Time is split into collection, training (the PPO update) and,
-for MemoPPO, the refresh after each update.
+Both algorithms run the same workloads in one process, with the same PPO settings, taking turns
+one rollout and update at a time, so their ratio is measured side by side under the same load
+(this machine is noisy: compare ratios, not absolute numbers across runs). Time is split into
+collection, training (the PPO update) and, for MemoPPO, the refresh after each update.
 
 Workloads:
 
@@ -116,39 +116,62 @@ def n_params(model: BaseAlgorithm) -> int:
     return sum(p.numel() for p in model.policy.parameters())
 
 
-def time_learn(model: BaseAlgorithm, timesteps: int) -> dict[str, float]:
-    """Run ``learn`` and return env-steps/s and the phase split."""
-    timer = PhaseTimer()
-    start = time.perf_counter()
-    model.learn(timesteps, callback=timer)
-    wall = time.perf_counter() - start
-    refresh = getattr(model, "refresh_seconds", 0.0)
-    return dict(
-        steps_per_s=model.num_timesteps / wall,
-        wall_s=wall,
-        collect_s=timer.collect,
-        train_s=timer.update - refresh,
-        refresh_s=refresh,
-        timesteps=model.num_timesteps,
-    )
+def time_learn_interleaved(models: list[BaseAlgorithm], timesteps: int) -> list[dict[str, float]]:
+    """
+    Run ``learn`` for every model, one rollout and update at a time, taking turns; return each model's
+    env-steps/s and phase split.
+
+    Taking turns puts every model under the same load as the others: run one after the other, a
+    burst of load from elsewhere on this noisy machine lands on one model only and skews the ratio.
+    The order is reversed every round, so that no model always runs first.
+
+    :param models: The models (each learns from its own env).
+    :param timesteps: Env steps per model.
+    :return: One dict per model, in order.
+    """
+    timers = [PhaseTimer() for _ in models]
+    walls = [0.0] * len(models)
+    order = list(range(len(models)))
+    rounds = 0
+    while any(m.num_timesteps < timesteps for m in models):
+        for i in order if rounds % 2 == 0 else order[::-1]:
+            model = models[i]
+            if model.num_timesteps >= timesteps:
+                continue
+            # One learn() call per rollout: learn() collects a rollout, then updates.
+            start = time.perf_counter()
+            model.learn(model.n_steps * model.n_envs, callback=timers[i], reset_num_timesteps=rounds == 0)
+            walls[i] += time.perf_counter() - start
+        rounds += 1
+    results = []
+    for model, timer, wall in zip(models, timers, walls, strict=True):
+        refresh = getattr(model, "refresh_seconds", 0.0)
+        results.append(
+            dict(
+                steps_per_s=model.num_timesteps / wall,
+                wall_s=wall,
+                collect_s=timer.collect,
+                train_s=timer.update - refresh,
+                refresh_s=refresh,
+                timesteps=model.num_timesteps,
+            )
+        )
+    return results
 
 
 def bench_workload(work: Workload, timesteps: int, prefixes: list[str], seed: int, console: Console) -> list[dict[str, Any]]:
-    rows = []
     lstm = RecurrentPPO("MlpLstmPolicy", work.make_env(seed), seed=seed, policy_kwargs=work.lstm_kwargs, **work.ppo)
-    rows.append(
-        dict(workload=work.name, algo="RecurrentPPO", prefix="-", params=n_params(lstm), **time_learn(lstm, timesteps))
-    )
-    console.print(_line(rows[-1]))
-    for prefix in prefixes:
-        memo = MemoPPO(
-            "MlpPolicy", work.make_env(seed), seed=seed, policy_kwargs=work.memo_kwargs, train_prefix=prefix, **work.ppo
-        )
-        rows.append(
-            dict(workload=work.name, algo="MemoPPO", prefix=prefix, params=n_params(memo), **time_learn(memo, timesteps))
-        )
+    memos = [
+        MemoPPO("MlpPolicy", work.make_env(seed), seed=seed, policy_kwargs=work.memo_kwargs, train_prefix=prefix, **work.ppo)
+        for prefix in prefixes
+    ]
+    timings = time_learn_interleaved([lstm, *memos], timesteps)
+    rows = [dict(workload=work.name, algo="RecurrentPPO", prefix="-", params=n_params(lstm), **timings[0])]
+    for prefix, memo, timing in zip(prefixes, memos, timings[1:], strict=True):
+        rows.append(dict(workload=work.name, algo="MemoPPO", prefix=prefix, params=n_params(memo), **timing))
         rows[-1]["ratio"] = rows[-1]["steps_per_s"] / rows[0]["steps_per_s"]
-        console.print(_line(rows[-1]))
+    for row in rows:
+        console.print(_line(row))
     return rows
 
 

@@ -47,10 +47,21 @@ class _PendingSummaries:
     valid: th.Tensor  # (B,) rows whose segment closed
     n: th.Tensor  # (B,) index of the closed segment (positions n*l_sum + k)
 
+    def head(self: _PendingSummaries | None, rows: int) -> _PendingSummaries | None:
+        """The leading ``rows`` rows (those still active in the next chunk); ``None`` stays ``None``."""
+        if self is None or rows == len(self.valid):
+            return self
+        return _PendingSummaries(self.summaries[:rows], self.valid[:rows], self.n[:rows])
+
 
 @dataclass
 class _TrainingMemory:
-    """The memory KV carried from segment to segment inside the autograd graph."""
+    """
+    The memory KV carried from segment to segment inside the autograd graph.
+
+    Rows are sorted so that each chunk runs on a prefix of them; a block holds the rows that were
+    active when it was written, so every method takes the number of leading rows it is asked about.
+    """
 
     window: int | None  # memory tokens visible (streaming budget; rmt: l_sum)
     total: th.Tensor  # (B,) memory tokens written so far this trial
@@ -59,29 +70,44 @@ class _TrainingMemory:
     def append(self, block: _MemoryBlock) -> None:
         self.blocks.append(block)
         if self.window is not None:  # drop blocks no row can see any more
-            self.blocks = [b for b in self.blocks if (b.valid & (b.index >= self.total[:, None] - self.window)).any()]
+            self.blocks = [
+                b for b in self.blocks if (b.valid & (b.index >= self.total[: len(b.valid), None] - self.window)).any()
+            ]
 
-    def kv(self, layer: int) -> tuple[th.Tensor | None, th.Tensor | None]:
+    def kv(self, layer: int, rows: int) -> tuple[th.Tensor | None, th.Tensor | None]:
         if not self.blocks:
             return None, None
-        return th.cat([b.k[layer] for b in self.blocks], dim=2), th.cat([b.v[layer] for b in self.blocks], dim=2)
+        if len(self.blocks) == 1:
+            return self.blocks[0].k[layer][:rows], self.blocks[0].v[layer][:rows]
+        return th.cat([b.k[layer][:rows] for b in self.blocks], dim=2), th.cat([b.v[layer][:rows] for b in self.blocks], dim=2)
 
-    def meta(self) -> tuple[th.Tensor, th.Tensor, th.Tensor | None]:
-        valid = th.cat([b.valid for b in self.blocks], dim=1)
-        index = th.cat([b.index for b in self.blocks], dim=1)
-        episode = None if self.blocks[0].episode is None else th.cat([b.episode for b in self.blocks], dim=1)
+    def meta(self, rows: int) -> tuple[th.Tensor, th.Tensor, th.Tensor | None]:
+        valid = th.cat([b.valid[:rows] for b in self.blocks], dim=1)
+        index = th.cat([b.index[:rows] for b in self.blocks], dim=1)
+        episode = None if self.blocks[0].episode is None else th.cat([b.episode[:rows] for b in self.blocks], dim=1)
         return valid, index, episode
 
-    def visible(self) -> th.Tensor:
-        """``(B, M)`` entries a summary-based segment may attend to (independent of the query)."""
-        valid, index, _ = self.meta()
+    def visible(self, rows: int) -> th.Tensor:
+        """``(rows, M)`` entries a summary-based segment may attend to (independent of the query)."""
+        valid, index, _ = self.meta(rows)
         if self.window is not None:
-            valid = valid & (index >= self.total[:, None] - self.window)
+            valid = valid & (index >= self.total[:rows, None] - self.window)
         return valid
+
+    def add_total(self, added: th.Tensor) -> None:
+        """Count ``added`` new tokens for the leading ``len(added)`` rows."""
+        self.total = self.total + nn.functional.pad(added, (0, len(self.total) - len(added)))
 
     def detach(self) -> None:
         for b in self.blocks:
             b.k, b.v = [k.detach() for k in b.k], [v.detach() for v in b.v]
+
+
+def _take_rows(rows, order: th.Tensor):
+    """The given rows of a tensor or a :class:`MemoState` (``None`` stays ``None``)."""
+    if rows is None:
+        return None
+    return rows.select(order) if isinstance(rows, MemoState) else rows[order]
 
 
 class MemoTransformer(nn.Module):
@@ -315,6 +341,43 @@ class MemoTransformer(nn.Module):
         scales = self._depth_scales()
         zeros = th.zeros(B, dtype=th.long, device=dev)
         j = state.seg_len.clone() if state is not None else zeros.clone()
+        # The segment in progress in ``state`` closes at its own length; later ones at ``s``.
+        in_progress = state_segment_length if state_segment_length is not None else cfg.l_seg
+        seg_total = th.where(j > 0, in_progress, s) if cfg.uses_summaries else zeros
+        if cfg.uses_summaries and (j >= seg_total).any():
+            raise ValueError(f"state_segment_length={in_progress} is not above the state's segment fill {j.max().item()}.")
+
+        # Rows run chunk by chunk, a chunk being each row's next piece up to a segment close. Ragged rows
+        # need different numbers of chunks; sorted by that number, chunk c runs on a prefix of the rows
+        # only, instead of carrying finished rows along as padding.
+        chunks = self._chunks_per_row(lengths, j, seg_total, s, return_state)
+        order = th.argsort(chunks, descending=True, stable=True)
+        if bool((order == th.arange(B, device=dev)).all()):
+            return self._forward_sorted(x, lengths, state, inner_episode_starts, s, return_state, j, seg_total, chunks, scales)
+        rows = (x[order], lengths[order], _take_rows(state, order), _take_rows(inner_episode_starts, order))
+        y, new_state = self._forward_sorted(*rows, s, return_state, j[order], seg_total[order], chunks[order], scales)
+        inverse = th.argsort(order)
+        return y[inverse], _take_rows(new_state, inverse)
+
+    def _forward_sorted(
+        self,
+        x: th.Tensor,
+        lengths: th.Tensor,
+        state: MemoState | None,
+        inner_episode_starts: th.Tensor | None,
+        s: int,
+        return_state: bool,
+        j: th.Tensor,
+        seg_total: th.Tensor,
+        chunks: th.Tensor,
+        scales: list[float | None] | None,
+    ) -> tuple[th.Tensor, MemoState | None]:
+        """:meth:`forward_trials` for rows sorted by ``chunks``, the number of chunks each takes (descending)."""
+        cfg = self.config
+        B, T, _ = x.shape
+        dev = x.device
+        zeros = th.zeros(B, dtype=th.long, device=dev)
+        active = (chunks[None, :] > th.arange(max(chunks.tolist(), default=0), device=dev)[:, None]).sum(1).tolist()
         n = state.n_segments.clone() if state is not None else zeros.clone()
         t0 = state.trial_step.clone() if state is not None else zeros.clone()
         episode = None
@@ -323,18 +386,12 @@ class MemoTransformer(nn.Module):
             episode = (state.episode[:, None] if state is not None else zeros[:, None]) + starts.cumsum(1)
 
         memory, seg_prefix = self._memory_from_state(state, B, dev)
-        # The segment in progress in ``state`` closes at its own length; later ones at ``s``.
-        in_progress = state_segment_length if state_segment_length is not None else cfg.l_seg
-        seg_total = th.where(j > 0, in_progress, s) if cfg.uses_summaries else zeros
-        if cfg.uses_summaries and (j >= seg_total).any():
-            raise ValueError(f"state_segment_length={in_progress} is not above the state's segment fill {j.max().item()}.")
         start = zeros.clone()
         outs, gather_index, offset = [], th.zeros(B, T, dtype=th.long, device=dev), 0
         last_chunk = th.full((B,), -1, dtype=th.long, device=dev)  # -1: the state's segment, -2: closed
         chunk_kv: list[tuple[list[th.Tensor], list[th.Tensor], th.Tensor]] = []
         pending: _PendingSummaries | None = None
-        chunk_i = 0
-        while True:
+        for chunk_i, b in enumerate(active):
             remaining = lengths - start
             clen = th.clamp(
                 th.minimum(remaining, seg_total - j if cfg.uses_summaries else th.full_like(remaining, cfg.l_seg)), min=0
@@ -343,16 +400,22 @@ class MemoTransformer(nn.Module):
             if C == 0:
                 break
             p = th.arange(C, device=dev)
-            tok_valid = p < clen[:, None]  # (B, C)
-            src = th.clamp(start[:, None] + p, max=T - 1)
-            xc = x.gather(1, src[..., None].expand(B, C, x.shape[-1]))
-            steps = t0[:, None] + start[:, None] + p
-            tok_episode = None if episode is None else episode.gather(1, src)
-            prefix = seg_prefix if chunk_i == 0 else None
+            tok_valid = p < clen[:b, None]  # (b, C)
+            src = th.clamp(start[:b, None] + p, max=T - 1)
+            xc = x[:b].gather(1, src[..., None].expand(b, C, x.shape[-1]))
             if cfg.uses_summaries:
                 closing = (j + clen == seg_total) & (clen > 0)
                 out, obs_kv, pending = self._summary_chunk(
-                    xc, tok_valid, n, j, seg_total, memory, prefix, pending, closing, scales
+                    xc,
+                    tok_valid,
+                    n[:b],
+                    j[:b],
+                    seg_total[:b],
+                    memory,
+                    seg_prefix if chunk_i == 0 else None,
+                    _PendingSummaries.head(pending, b),
+                    closing[:b],
+                    scales,
                 )
                 if return_state:
                     chunk_kv.append((*obs_kv, clen))
@@ -360,16 +423,17 @@ class MemoTransformer(nn.Module):
                 n, j = n + closing.long(), th.where(closing, 0, j + clen)
                 seg_total = th.where(closing, s, seg_total)
             else:
+                steps = t0[:b, None] + start[:b, None] + p
+                tok_episode = None if episode is None else episode[:b].gather(1, src)
                 out, kv_new = self._full_context_chunk(xc, tok_valid, steps, tok_episode, memory, scales)
                 memory.append(_MemoryBlock(kv_new[0], kv_new[1], tok_valid, steps, tok_episode))
-                memory.total = memory.total + clen
-            outs.append(out)
+                memory.add_total(clen[:b])
+            outs.append(out.reshape(b * C, cfg.d_model))
             rows, cols = tok_valid.nonzero(as_tuple=True)
-            gather_index[rows, start[rows] + cols] = offset + cols
-            offset += C
+            gather_index[rows, start[rows] + cols] = offset + rows * C + cols
+            offset += b * C
             start = start + clen
-            chunk_i += 1
-            if cfg.tbptt_segments is not None and chunk_i % cfg.tbptt_segments == 0:
+            if cfg.tbptt_segments is not None and (chunk_i + 1) % cfg.tbptt_segments == 0:
                 memory.detach()
                 if pending is not None:
                     pending = _PendingSummaries(pending.summaries.detach(), pending.valid, pending.n)
@@ -378,8 +442,7 @@ class MemoTransformer(nn.Module):
         if not outs:
             y = x.new_zeros(B, T, cfg.d_model)
         else:
-            flat = th.cat(outs, dim=1)
-            y = flat.gather(1, gather_index[..., None].expand(B, T, cfg.d_model))
+            y = th.cat(outs)[gather_index]
             y = y * (th.arange(T, device=dev) < lengths[:, None])[..., None]
         new_state = None
         if return_state:
@@ -387,6 +450,20 @@ class MemoTransformer(nn.Module):
                 memory, state, seg_prefix, chunk_kv, last_chunk, n, j, t0 + lengths, episode, lengths
             )
         return y, new_state
+
+    def _chunks_per_row(self, lengths: th.Tensor, j: th.Tensor, seg_total: th.Tensor, s: int, return_state: bool) -> th.Tensor:
+        """``(B,)`` chunks each row takes in :meth:`forward_trials` (its pieces between segment closes)."""
+        cfg = self.config
+        if not cfg.uses_summaries:
+            return (lengths + cfg.l_seg - 1) // cfg.l_seg
+        first = th.minimum(lengths, seg_total - j)
+        chunks = th.where(lengths > 0, 1 + (lengths - first + s - 1) // s, 0)
+        if return_state and not cfg.direct_kv:
+            # A row whose last piece closes a segment stays for one more chunk: its summaries are
+            # re-encoded there, as the state needs them.
+            after_first = lengths - (seg_total - j)
+            chunks = chunks + ((lengths > 0) & (after_first >= 0) & (th.remainder(after_first, s) == 0)).long()
+        return chunks
 
     def _memory_from_state(self, state: MemoState | None, B: int, dev: th.device):
         """The carried memory and the in-progress segment's KV, taken from an acting state."""
@@ -453,19 +530,20 @@ class MemoTransformer(nn.Module):
         ii = th.arange(Q, device=dev)
         is_summary = ii < P
         key_parts = []
-        total_after = memory.total if pending is None else memory.total + l_sum * pending.valid.long()
+        total = memory.total[:B]
+        total_after = total if pending is None else total + l_sum * pending.valid.long()
         if memory.blocks:
-            valid, index, _ = memory.meta()
+            valid, index, _ = memory.meta(B)
             if cfg.variant == "rmt" or memory.window is None:
                 old_for_summaries = valid if cfg.variant == "memo" else th.zeros_like(valid)
             else:
-                old_for_summaries = valid & (index >= memory.total[:, None] - memory.window)
+                old_for_summaries = valid & (index >= total[:, None] - memory.window)
             old_for_rest = valid if memory.window is None else valid & (index >= total_after[:, None] - memory.window)
             key_parts.append(th.where(is_summary[None, :, None], old_for_summaries[:, None, :], old_for_rest[:, None, :]))
         if seg_prefix is not None:
-            key_parts.append(seg_prefix[2][:, None, :].expand(B, Q, -1) & ~is_summary[None, :, None])
+            key_parts.append(seg_prefix[2][:B, None, :].expand(B, Q, -1) & ~is_summary[None, :, None])
         if pending is not None:
-            new_index = memory.total[:, None] + qk
+            new_index = total[:, None] + qk
             new_ok = pending.valid[:, None].expand(B, l_sum)
             if memory.window is not None:
                 new_ok = new_ok & (new_index >= total_after[:, None] - memory.window)
@@ -481,10 +559,11 @@ class MemoTransformer(nn.Module):
 
         kvs = []
         for i in range(cfg.n_layers):
-            mk, mv = memory.kv(i)
+            mk, mv = memory.kv(i, B)
             if seg_prefix is not None:
-                mk = seg_prefix[0][i] if mk is None else th.cat([mk, seg_prefix[0][i]], dim=2)
-                mv = seg_prefix[1][i] if mv is None else th.cat([mv, seg_prefix[1][i]], dim=2)
+                pk, pv = seg_prefix[0][i][:B], seg_prefix[1][i][:B]
+                mk = pk if mk is None else th.cat([mk, pk], dim=2)
+                mv = pv if mv is None else th.cat([mv, pv], dim=2)
             kvs.append(ConcatKV(mk, mv))
         out = self._run(tokens, positions, mask, kvs, scales)
         kv_new = self._new_kv(kvs, B, Q, dev, xc.dtype)
@@ -505,8 +584,8 @@ class MemoTransformer(nn.Module):
     def _append_summaries(memory: _TrainingMemory, new_k, new_v, valid: th.Tensor) -> None:
         """Add one summary block to the memory for the rows in ``valid``."""
         l_sum = new_k[0].shape[2]
-        index = memory.total[:, None] + th.arange(l_sum, device=valid.device)
-        memory.total = memory.total + l_sum * valid.long()
+        index = memory.total[: len(valid), None] + th.arange(l_sum, device=valid.device)
+        memory.add_total(l_sum * valid.long())
         memory.append(_MemoryBlock(new_k, new_v, valid[:, None].expand(-1, l_sum), index))
 
     def _reencode(
@@ -518,8 +597,8 @@ class MemoTransformer(nn.Module):
         qk = th.arange(l_sum, device=dev)
         causal = th.ones(l_sum, l_sum, dtype=th.bool, device=dev).tril().expand(B, l_sum, l_sum)
         if cfg.variant == "memo" and memory.blocks:
-            mask = th.cat([memory.visible()[:, None, :].expand(B, l_sum, -1), causal], dim=-1)
-            kvs = [ConcatKV(*memory.kv(i)) for i in range(cfg.n_layers)]
+            mask = th.cat([memory.visible(B)[:, None, :].expand(B, l_sum, -1), causal], dim=-1)
+            kvs = [ConcatKV(*memory.kv(i, B)) for i in range(cfg.n_layers)]
         else:  # rmt re-encodes alone, at 0..l_sum-1
             mask = causal
             kvs = [ConcatKV(None, None) for _ in range(cfg.n_layers)]
@@ -543,7 +622,7 @@ class MemoTransformer(nn.Module):
         chunk_keys = (p[:, None] >= p[None, :]) & tok_valid[:, None, :]
         key_steps, key_parts = steps, []
         if memory.blocks:
-            valid, index, episode = memory.meta()
+            valid, index, episode = memory.meta(B)
             key_parts.append(valid[:, None, :].expand(B, C, -1))
             key_steps = th.cat([index, steps], dim=1)
             key_episode = None if tok_episode is None else th.cat([episode, tok_episode], dim=1)
@@ -555,7 +634,7 @@ class MemoTransformer(nn.Module):
         if key_episode is not None:
             mask = mask & (key_episode[:, None, :] == tok_episode[:, :, None])
         mask = mask | th.cat([th.zeros_like(mask[..., : mask.shape[-1] - C]), (p[:, None] == p[None, :]).expand(B, C, C)], -1)
-        kvs = [ConcatKV(*memory.kv(i)) for i in range(cfg.n_layers)]
+        kvs = [ConcatKV(*memory.kv(i, B)) for i in range(cfg.n_layers)]
         out = self._run(xc, steps, mask[:, None], kvs, scales)
         return out, self._new_kv(kvs, B, C, xc.device, xc.dtype)
 
@@ -593,17 +672,15 @@ class MemoTransformer(nn.Module):
             if cfg.memory_budget is None and cfg.variant != "rmt":
                 new.grow_memory(max_total)
             S, cap = new.seg_capacity, new.mem_capacity
-            if memory.blocks:
-                valid, index, ep = memory.meta()
-                keep = valid & (index >= memory.total[:, None] - cap)
+            for block in memory.blocks:  # blocks may hold only the leading rows (see _TrainingMemory)
+                keep = block.valid & (block.index >= memory.total[: len(block.valid), None] - cap)
                 b_idx, m_idx = keep.nonzero(as_tuple=True)
-                slot = S + th.remainder(index[b_idx, m_idx], cap)
+                slot = S + th.remainder(block.index[b_idx, m_idx], cap)
                 for i in range(cfg.n_layers):
-                    mk, mv = memory.kv(i)
-                    new.k[i][b_idx, :, slot] = mk[b_idx, :, m_idx].to(new.k.dtype)
-                    new.v[i][b_idx, :, slot] = mv[b_idx, :, m_idx].to(new.v.dtype)
-                if new.slot_episode is not None and ep is not None:
-                    new.slot_episode[b_idx, slot] = ep[b_idx, m_idx]
+                    new.k[i][b_idx, :, slot] = block.k[i][b_idx, :, m_idx].to(new.k.dtype)
+                    new.v[i][b_idx, :, slot] = block.v[i][b_idx, :, m_idx].to(new.v.dtype)
+                if new.slot_episode is not None and block.episode is not None:
+                    new.slot_episode[b_idx, slot] = block.episode[b_idx, m_idx]
             new.mem_written.copy_(memory.total)
             new.mem_len.copy_(th.clamp(memory.total, max=cap))
             new.n_segments.copy_(n)

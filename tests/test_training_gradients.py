@@ -1,0 +1,85 @@
+"""
+Gradients of the training path: the block's written-out backward equals autograd's, and a batch of
+ragged rows (run chunk by chunk on the rows still active) gives each row the gradients it gets alone.
+"""
+
+from __future__ import annotations
+
+import pytest
+import torch as th
+
+from sb3_memo.memory import MemoConfig, MemoTransformer
+from sb3_memo.memory.layers import Block, ConcatKV, rope_angles
+
+D, H = 16, 2
+
+
+@pytest.mark.parametrize("mlp", ["gelu", "gated"])
+@pytest.mark.parametrize("prefix", [0, 5])
+@pytest.mark.parametrize("scale", [1.0, 1.25])
+def test_block_backward_equals_autograd(mlp, prefix, scale):
+    th.manual_seed(0)
+    block = Block(MemoConfig(d_model=D, n_layers=1, n_heads=H, d_ff=32, l_seg=5, l_sum=2, mlp=mlp)).double()
+    with th.no_grad():
+        for p in block.parameters():
+            p.normal_(0, 0.3)
+    B, T, hd = 3, 4, D // H
+    x = th.randn(B, T, D, dtype=th.float64, requires_grad=True)
+    pk = th.randn(B, H, prefix, hd, dtype=th.float64, requires_grad=True) if prefix else None
+    pv = th.randn(B, H, prefix, hd, dtype=th.float64, requires_grad=True) if prefix else None
+    cos, sin = (t.double() for t in rope_angles(th.randint(0, 20, (B, T)), hd, 10000.0))
+    mask = th.rand(B, 1, T, prefix + T) > 0.3
+    mask[..., prefix:] |= th.eye(T, dtype=th.bool)  # every query keeps a key
+
+    def run(written_out: bool):
+        kv = ConcatKV(pk, pv)
+        out = block(x, cos, sin, mask, kv, scale) if written_out else block.compute(x, cos, sin, mask, kv, scale)
+        return out, kv.new_k, kv.new_v
+
+    fused, plain = run(True), run(False)
+    assert fused[0].grad_fn.name().endswith("_BlockFunctionBackward")  # the written-out backward ran
+    assert plain[0].grad_fn.name() != fused[0].grad_fn.name()
+    grads_out = [th.randn_like(t) for t in fused]
+    inputs = [x, *([pk, pv] if prefix else []), *block.parameters()]
+    for a, b in zip(th.autograd.grad(fused, inputs, grads_out), th.autograd.grad(plain, inputs, grads_out), strict=True):
+        th.testing.assert_close(a, b, atol=1e-12, rtol=0)
+    for a, b in zip(fused, plain, strict=True):
+        assert th.equal(a, b)
+
+
+@pytest.mark.parametrize("variant", ["memo", "rmt", "fct", "memo-direct-kv"])
+@pytest.mark.parametrize("from_state", [False, True])
+def test_ragged_batch_gives_each_row_its_own_gradients(variant, from_state):
+    """Rows taking 1 to 4 chunks, out of order: batched outputs and gradients equal each row run alone."""
+    th.manual_seed(0)
+    kwargs = dict(variant="memo", direct_kv=True) if variant == "memo-direct-kv" else dict(variant=variant)
+    model = MemoTransformer(MemoConfig(d_model=D, n_layers=2, n_heads=H, d_ff=32, l_seg=5, l_sum=2, **kwargs)).train()
+    lengths = th.tensor([3, 17, 0, 9, 12, 5])
+    B, T = len(lengths), int(lengths.max())
+    x = th.randn(B, T, D)
+    state = None
+    if from_state:  # rows start mid-segment, at different fills
+        with th.no_grad():
+            fills = th.tensor([7, 2, 4, 0, 6, 3])
+            state = model.forward_trials(th.randn(B, 8, D), fills, segment_length=5, return_state=True)[1]
+
+    def loss_and_grads(rows: list[int]):
+        model.zero_grad()
+        xb = x[rows].clone().requires_grad_(True)
+        sb = None if state is None else state.select(rows)
+        y, _ = model.forward_trials(xb, lengths[rows], state=sb, segment_length=4)
+        if y.requires_grad:  # a row of length 0 alone has no graph: its gradients are zero
+            (y * th.linspace(-1, 1, D)).square().sum().backward()
+        grad_x = xb.grad if xb.grad is not None else th.zeros_like(xb)
+        return y.detach(), grad_x, [p.grad.clone() if p.grad is not None else th.zeros_like(p) for p in model.parameters()]
+
+    y_all, gx_all, gp_all = loss_and_grads(list(range(B)))
+    gp_sum = [th.zeros_like(p) for p in model.parameters()]
+    for b in range(B):
+        y_b, gx_b, gp_b = loss_and_grads([b])
+        th.testing.assert_close(y_all[b], y_b[0], atol=1e-5, rtol=0)
+        th.testing.assert_close(gx_all[b], gx_b[0], atol=1e-5, rtol=0)
+        gp_sum = [a + g for a, g in zip(gp_sum, gp_b, strict=True)]
+    for a, b in zip(gp_all, gp_sum, strict=True):
+        th.testing.assert_close(a, b, atol=1e-4, rtol=1e-4)
+    assert any(g.abs().sum() > 0 for g in gp_all)
