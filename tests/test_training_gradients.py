@@ -83,3 +83,41 @@ def test_ragged_batch_gives_each_row_its_own_gradients(variant, from_state):
     for a, b in zip(gp_all, gp_sum, strict=True):
         th.testing.assert_close(a, b, atol=1e-4, rtol=1e-4)
     assert any(g.abs().sum() > 0 for g in gp_all)
+
+
+@pytest.mark.parametrize("variant", ["memo", "rmt", "fct"])
+def test_a_cached_plan_gives_the_same_outputs_and_gradients(variant):
+    """forward_trials with plan_cache: a second call on the same rows reuses the plan and matches a fresh one."""
+    th.manual_seed(0)
+    model = MemoTransformer(MemoConfig(d_model=D, n_layers=2, n_heads=H, d_ff=32, l_seg=5, l_sum=2, variant=variant)).train()
+    lengths = th.tensor([3, 17, 0, 9, 12, 5])
+    x = th.randn(len(lengths), int(lengths.max()), D)
+    with th.no_grad():
+        state = model.forward_trials(
+            x, th.tensor([7, 2, 4, 0, 6, 3]).clamp(max=x.shape[1]), segment_length=5, return_state=True
+        )[1]
+    cache: dict = {}
+
+    def run(plan_cache):
+        model.zero_grad()
+        xb = x.clone().requires_grad_(True)
+        y, new_state = model.forward_trials(
+            xb, lengths, state=state, segment_length=4, return_state=True, plan_cache=plan_cache
+        )
+        y.square().sum().backward()
+        return y.detach(), xb.grad, [p.grad.clone() for p in model.parameters() if p.grad is not None], new_state
+
+    first = run(cache)
+    assert len(cache) == 1
+    plan = next(iter(cache.values()))
+    cached = run(cache)
+    assert next(iter(cache.values())) is plan  # reused, not re-planned
+    fresh = run(None)
+    for got in (cached, first):
+        th.testing.assert_close(got[0], fresh[0], atol=0, rtol=0)
+        th.testing.assert_close(got[1], fresh[1], atol=0, rtol=0)
+        for a, b in zip(got[2], fresh[2], strict=True):
+            th.testing.assert_close(a, b, atol=0, rtol=0)
+        for name in ("seg_len", "mem_len", "mem_written", "n_segments", "trial_step"):
+            assert th.equal(getattr(got[3], name), getattr(fresh[3], name))
+        th.testing.assert_close(got[3].k, fresh[3].k, atol=0, rtol=0)

@@ -331,7 +331,9 @@ class MemoActorCriticPolicy(ActorCriticPolicy):
         return memory_in(self._features(flat, extractor)).reshape(R, T, -1)
 
     @staticmethod
-    def _trunk_rows(core: MemoTransformer, x: th.Tensor, rows: MemoRows, init_state, inner: th.Tensor | None) -> th.Tensor:
+    def _trunk_rows(
+        core: MemoTransformer, x: th.Tensor, rows: MemoRows, init_state, inner: th.Tensor | None, plans: dict
+    ) -> th.Tensor:
         """Re-run rows of tokens through ``core``; return the outputs at the loss steps, ``(N, d_model)``."""
         R, T, _ = x.shape
         s = core.draw_segment_length()
@@ -341,12 +343,14 @@ class MemoActorCriticPolicy(ActorCriticPolicy):
             # k = 0: the whole prefix under no_grad; k > 0: from the segment boundary k segments before the loss steps.
             grad_start = rows.loss_start.clone() if k == 0 else th.clamp(rows.loss_start // s - k, min=0) * s
         if int(grad_start.max()) == 0:
-            y, _ = core.forward_trials(x, rows.lengths, state=init_state, inner_episode_starts=inner, segment_length=s)
+            y, _ = core.forward_trials(
+                x, rows.lengths, state=init_state, inner_episode_starts=inner, segment_length=s, plan_cache=plans
+            )
             t = th.arange(T, device=x.device)
             return y[(t >= rows.loss_start[:, None]) & (t < rows.lengths[:, None])]
         with th.no_grad():
             _, prefix_state = core.forward_trials(
-                x.detach(), grad_start, inner_episode_starts=inner, segment_length=s, return_state=True
+                x.detach(), grad_start, inner_episode_starts=inner, segment_length=s, return_state=True, plan_cache=plans
             )
         rest = rows.lengths - grad_start
         width = int(rest.max())
@@ -355,7 +359,13 @@ class MemoActorCriticPolicy(ActorCriticPolicy):
         x_rest = x.gather(1, src[..., None].expand(R, width, x.shape[-1]))
         inner_rest = None if inner is None else inner.gather(1, src)
         y, _ = core.forward_trials(
-            x_rest, rest, state=prefix_state, inner_episode_starts=inner_rest, segment_length=s, state_segment_length=s
+            x_rest,
+            rest,
+            state=prefix_state,
+            inner_episode_starts=inner_rest,
+            segment_length=s,
+            state_segment_length=s,
+            plan_cache=plans,
         )
         return y[(t >= (rows.loss_start - grad_start)[:, None]) & (t < rest[:, None])]
 
@@ -376,7 +386,8 @@ class MemoActorCriticPolicy(ActorCriticPolicy):
         for i, (core, memory_in, extractor) in enumerate(self._memory_paths()):
             init = None if rows.init_state is None else rows.init_state[i]
             x = self._row_tokens(rows.observations, memory_in, extractor)
-            trunks.append(self._trunk_rows(core, x, rows, init, self._inner_starts(rows.observations)))
+            plans = rows.plans.setdefault(i, {})
+            trunks.append(self._trunk_rows(core, x, rows, init, self._inner_starts(rows.observations), plans))
         latent_pi, latent_vf = self.mlp_extractor.forward_actor(trunks[0]), self.mlp_extractor.forward_critic(trunks[-1])
         distribution = self._get_action_dist_from_latent(latent_pi)
         return self.value_net(latent_vf), distribution.log_prob(actions), distribution.entropy()

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import NamedTuple
 
 import torch as th
@@ -49,6 +49,8 @@ class MemoRows:
     :param init_state: States the rows continue from (``"state"`` prefix), or ``None`` (rows start at their trial).
     :param prefix_grad_segments: ``None``: gradients through the whole prefix; ``0``: the prefix runs under
         ``no_grad``; ``k``: gradients through the last ``k`` segments before the loss steps.
+    :param plans: Per memory core, the plans of its ``forward_trials`` calls on these rows (they do not
+        depend on the weights, so later epochs over the same minibatch reuse them).
     """
 
     observations: TensorObs
@@ -56,6 +58,7 @@ class MemoRows:
     loss_start: th.Tensor
     init_state: MemoStates | None = None
     prefix_grad_segments: int | None = None
+    plans: dict[int, dict] = field(default_factory=dict, repr=False)
 
     @property
     def n_loss_steps(self) -> int:

@@ -18,7 +18,7 @@ through the stack as memory tokens, and the segment's raw observations are dropp
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import torch as th
 from torch import nn
@@ -30,20 +30,21 @@ from sb3_memo.memory.state import CacheKV, MemoState
 
 @dataclass
 class _MemoryBlock:
-    """Memory tokens added at once during a training forward (per-layer KV, per-row metadata)."""
+    """Memory tokens added at once during a training forward: per-row metadata and, once run, per-layer KV."""
 
-    k: list[th.Tensor]  # n_layers x (B, H, m, hd)
-    v: list[th.Tensor]
-    valid: th.Tensor  # (B, m) bool
-    index: th.Tensor  # (B, m) trial-global memory index (fct: trial step)
-    episode: th.Tensor | None = None  # (B, m) inner-episode id (no-IEA only)
+    valid: th.Tensor  # (b, m) bool
+    index: th.Tensor  # (b, m) trial-global memory index (fct: trial step)
+    episode: th.Tensor | None = None  # (b, m) inner-episode id (no-IEA only)
+    k: list[th.Tensor] | None = None  # n_layers x (b, H, m, hd)
+    v: list[th.Tensor] | None = None
+    id: int = -1
 
 
 @dataclass
 class _PendingSummaries:
     """Summaries written at the end of a chunk, re-encoded at the start of the next one."""
 
-    summaries: th.Tensor  # (B, l_sum, d) final-normed query outputs
+    summaries: th.Tensor | None  # (B, l_sum, d) final-normed query outputs (None in a plan)
     valid: th.Tensor  # (B,) rows whose segment closed
     n: th.Tensor  # (B,) index of the closed segment (positions n*l_sum + k)
 
@@ -51,13 +52,14 @@ class _PendingSummaries:
         """The leading ``rows`` rows (those still active in the next chunk); ``None`` stays ``None``."""
         if self is None or rows == len(self.valid):
             return self
-        return _PendingSummaries(self.summaries[:rows], self.valid[:rows], self.n[:rows])
+        summaries = None if self.summaries is None else self.summaries[:rows]
+        return _PendingSummaries(summaries, self.valid[:rows], self.n[:rows])
 
 
 @dataclass
 class _TrainingMemory:
     """
-    The memory KV carried from segment to segment inside the autograd graph.
+    The memory carried from segment to segment during a training forward.
 
     Rows are sorted so that each chunk runs on a prefix of them; a block holds the rows that were
     active when it was written, so every method takes the number of leading rows it is asked about.
@@ -66,20 +68,28 @@ class _TrainingMemory:
     window: int | None  # memory tokens visible (streaming budget; rmt: l_sum)
     total: th.Tensor  # (B,) memory tokens written so far this trial
     blocks: list[_MemoryBlock] = field(default_factory=list)
+    next_id: int = 0
 
-    def append(self, block: _MemoryBlock) -> None:
+    def append(self, block: _MemoryBlock) -> int:
+        """Add a block (dropping blocks no row can see any more); return its id."""
+        block.id, self.next_id = self.next_id, self.next_id + 1
         self.blocks.append(block)
-        if self.window is not None:  # drop blocks no row can see any more
+        if self.window is not None:
             self.blocks = [
                 b for b in self.blocks if (b.valid & (b.index >= self.total[: len(b.valid), None] - self.window)).any()
             ]
+        return block.id
+
+    def ids(self) -> list[int]:
+        return [b.id for b in self.blocks]
+
+    def with_kv(self, kv: dict[int, tuple[list[th.Tensor], list[th.Tensor]]]) -> _TrainingMemory:
+        """A copy whose blocks carry the keys and values run for them."""
+        blocks = [replace(b, k=kv[b.id][0], v=kv[b.id][1]) for b in self.blocks]
+        return _TrainingMemory(self.window, self.total, blocks, self.next_id)
 
     def kv(self, layer: int, rows: int) -> tuple[th.Tensor | None, th.Tensor | None]:
-        if not self.blocks:
-            return None, None
-        if len(self.blocks) == 1:
-            return self.blocks[0].k[layer][:rows], self.blocks[0].v[layer][:rows]
-        return th.cat([b.k[layer][:rows] for b in self.blocks], dim=2), th.cat([b.v[layer][:rows] for b in self.blocks], dim=2)
+        return _cat_keys([b.k[layer][:rows] for b in self.blocks]), _cat_keys([b.v[layer][:rows] for b in self.blocks])
 
     def meta(self, rows: int) -> tuple[th.Tensor, th.Tensor, th.Tensor | None]:
         valid = th.cat([b.valid[:rows] for b in self.blocks], dim=1)
@@ -98,9 +108,53 @@ class _TrainingMemory:
         """Count ``added`` new tokens for the leading ``len(added)`` rows."""
         self.total = self.total + nn.functional.pad(added, (0, len(self.total) - len(added)))
 
-    def detach(self) -> None:
-        for b in self.blocks:
-            b.k, b.v = [k.detach() for k in b.k], [v.detach() for v in b.v]
+
+@dataclass
+class _Chunk:
+    """One chunk of a planned :meth:`MemoTransformer.forward_trials` call: what does not depend on the weights."""
+
+    b: int  # rows (the leading ones)
+    C: int  # observation tokens per row
+    src: th.Tensor  # (b, C, d) index of the tokens in the rows
+    clen: th.Tensor  # (B,) valid tokens per row
+    blocks: list[int]  # ids of the memory blocks attended, in key order
+    P: int = 0  # pending summaries re-encoded first (0 or l_sum)
+    prefix: bool = False  # the state's in-progress segment follows the memory blocks
+    cos: th.Tensor | None = None  # RoPE of the chunk's positions
+    sin: th.Tensor | None = None
+    mask: th.Tensor | None = None  # (b, 1, Q, K)
+    pending_id: int | None = None  # the block the re-encoded summaries become
+    query_id: int | None = None  # direct_kv: the block the queries' KV becomes
+    obs_id: int | None = None  # fct: the block the chunk's KV becomes
+    summaries: bool = False  # the query outputs are the next chunk's pending summaries
+    detach: bool = False  # tbptt: the memory is detached after this chunk
+
+
+@dataclass
+class _Plan:
+    """A planned :meth:`MemoTransformer.forward_trials` call over rows sorted by their number of chunks."""
+
+    order: th.Tensor | None  # the sort (None: already sorted)
+    inverse: th.Tensor | None
+    lengths: th.Tensor  # (B,) sorted
+    chunks: list[_Chunk] = field(default_factory=list)
+    prefix_valid: th.Tensor | None = None  # (B, P) held slots of the state's in-progress segment
+    gather_index: th.Tensor | None = None  # (B, T) each step's output among the chunks' outputs
+    length_mask: th.Tensor | None = None  # (B, T, 1)
+    # For the state after the rows (return_state):
+    memory: _TrainingMemory | None = None
+    pending: _PendingSummaries | None = None
+    last_chunk: th.Tensor | None = None
+    n: th.Tensor | None = None
+    j: th.Tensor | None = None
+    trial_step: th.Tensor | None = None
+    episode: th.Tensor | None = None
+
+
+def _cat_keys(parts: list[th.Tensor]) -> th.Tensor | None:
+    if not parts:
+        return None
+    return parts[0] if len(parts) == 1 else th.cat(parts, dim=2)
 
 
 def _take_rows(rows, order: th.Tensor):
@@ -156,6 +210,18 @@ class MemoTransformer(nn.Module):
     ) -> th.Tensor:
         """Run ``(B, q, d)`` tokens at ``(B, q)`` positions through every kept block, then the final norm."""
         cos, sin = rope_angles(positions, self.config.head_dim, self.config.rope_base)
+        return self._run_rotated(x, cos, sin, mask, kvs, scales)
+
+    def _run_rotated(
+        self,
+        x: th.Tensor,
+        cos: th.Tensor,
+        sin: th.Tensor,
+        mask: th.Tensor,
+        kvs: list[KVSource],
+        scales: list[float | None] | None = None,
+    ) -> th.Tensor:
+        """:meth:`_run` with the positions' RoPE tables given."""
         for i, block in enumerate(self.blocks):
             scale = 1.0 if scales is None else scales[i]
             if scale is not None:  # None: block dropped by depth dropout for this call
@@ -306,6 +372,7 @@ class MemoTransformer(nn.Module):
         segment_length: int | None = None,
         return_state: bool = False,
         state_segment_length: int | None = None,
+        plan_cache: dict | None = None,
     ) -> tuple[th.Tensor, MemoState | None]:
         """
         The training and refresh path: rows of whole trials, segment by segment, with gradients
@@ -316,6 +383,10 @@ class MemoTransformer(nn.Module):
         keeps the acting length ``l_seg``). The memory KV is carried from segment to segment
         rather than re-running the prefix.
 
+        A call is planned, then run. The plan (chunks, masks, positions, which memory each chunk
+        sees) does not depend on the weights, so a caller that re-runs the same rows (PPO's epochs
+        over one minibatch) can keep the plans in ``plan_cache`` and skip planning.
+
         :param x: ``(B, T, d_model)`` input tokens; row ``b`` holds ``lengths[b]`` valid steps.
         :param lengths: ``(B,)`` valid steps per row (default: all ``T``).
         :param state: Optional state the rows continue from (one env per row).
@@ -325,130 +396,24 @@ class MemoTransformer(nn.Module):
         :param state_segment_length: Length at which the segment in progress in ``state`` closes
             (default ``l_seg``, as for a state built by acting; pass the training length when the state
             came from a ``forward_trials`` call at that length).
+        :param plan_cache: A dict owned by the caller for rows that do not change between calls: the
+            same lengths, state counters and inner-episode starts (only the values of ``x`` and of the
+            state's keys and values may differ).
         :return: ``(B, T, d_model)`` outputs (zero past each row's length) and the state or ``None``.
         """
-        cfg = self.config
-        B, T, _ = x.shape
-        dev = x.device
-        lengths = th.full((B,), T, dtype=th.long, device=dev) if lengths is None else th.as_tensor(lengths, device=dev).long()
-        if lengths.shape != (B,) or (lengths < 0).any() or (lengths > T).any():
-            raise ValueError(f"lengths must be a ({B},) tensor with values in [0, {T}], got {lengths.tolist()}.")
-        if state is not None and state.batch_size != B:
-            raise ValueError(f"state holds {state.batch_size} envs but x has {B} rows.")
         s = segment_length if segment_length is not None else self.draw_segment_length()
-        if cfg.uses_summaries and s <= cfg.l_sum:
-            raise ValueError(f"segment_length={s} must exceed l_sum={cfg.l_sum}.")
         scales = self._depth_scales()
-        zeros = th.zeros(B, dtype=th.long, device=dev)
-        j = state.seg_len.clone() if state is not None else zeros.clone()
-        # The segment in progress in ``state`` closes at its own length; later ones at ``s``.
-        in_progress = state_segment_length if state_segment_length is not None else cfg.l_seg
-        seg_total = th.where(j > 0, in_progress, s) if cfg.uses_summaries else zeros
-        if cfg.uses_summaries and (j >= seg_total).any():
-            raise ValueError(f"state_segment_length={in_progress} is not above the state's segment fill {j.max().item()}.")
-
-        # Rows run chunk by chunk, a chunk being each row's next piece up to a segment close. Ragged rows
-        # need different numbers of chunks; sorted by that number, chunk c runs on a prefix of the rows
-        # only, instead of carrying finished rows along as padding.
-        chunks = self._chunks_per_row(lengths, j, seg_total, s, return_state)
-        order = th.argsort(chunks, descending=True, stable=True)
-        if bool((order == th.arange(B, device=dev)).all()):
-            return self._forward_sorted(x, lengths, state, inner_episode_starts, s, return_state, j, seg_total, chunks, scales)
-        rows = (x[order], lengths[order], _take_rows(state, order), _take_rows(inner_episode_starts, order))
-        y, new_state = self._forward_sorted(*rows, s, return_state, j[order], seg_total[order], chunks[order], scales)
-        inverse = th.argsort(order)
-        return y[inverse], _take_rows(new_state, inverse)
-
-    def _forward_sorted(
-        self,
-        x: th.Tensor,
-        lengths: th.Tensor,
-        state: MemoState | None,
-        inner_episode_starts: th.Tensor | None,
-        s: int,
-        return_state: bool,
-        j: th.Tensor,
-        seg_total: th.Tensor,
-        chunks: th.Tensor,
-        scales: list[float | None] | None,
-    ) -> tuple[th.Tensor, MemoState | None]:
-        """:meth:`forward_trials` for rows sorted by ``chunks``, the number of chunks each takes (descending)."""
-        cfg = self.config
-        B, T, _ = x.shape
-        dev = x.device
-        zeros = th.zeros(B, dtype=th.long, device=dev)
-        active = (chunks[None, :] > th.arange(max(chunks.tolist(), default=0), device=dev)[:, None]).sum(1).tolist()
-        n = state.n_segments.clone() if state is not None else zeros.clone()
-        t0 = state.trial_step.clone() if state is not None else zeros.clone()
-        episode = None
-        if not cfg.inter_episode_attention:
-            starts = th.zeros(B, T, dtype=th.long, device=dev) if inner_episode_starts is None else inner_episode_starts.long()
-            episode = (state.episode[:, None] if state is not None else zeros[:, None]) + starts.cumsum(1)
-
-        memory, seg_prefix = self._memory_from_state(state, B, dev)
-        start = zeros.clone()
-        outs, gather_index, offset = [], th.zeros(B, T, dtype=th.long, device=dev), 0
-        last_chunk = th.full((B,), -1, dtype=th.long, device=dev)  # -1: the state's segment, -2: closed
-        chunk_kv: list[tuple[list[th.Tensor], list[th.Tensor], th.Tensor]] = []
-        pending: _PendingSummaries | None = None
-        for chunk_i, b in enumerate(active):
-            remaining = lengths - start
-            clen = th.clamp(
-                th.minimum(remaining, seg_total - j if cfg.uses_summaries else th.full_like(remaining, cfg.l_seg)), min=0
-            )
-            C = int(clen.max()) if B > 0 else 0
-            if C == 0:
-                break
-            p = th.arange(C, device=dev)
-            tok_valid = p < clen[:b, None]  # (b, C)
-            src = th.clamp(start[:b, None] + p, max=T - 1)
-            xc = x[:b].gather(1, src[..., None].expand(b, C, x.shape[-1]))
-            if cfg.uses_summaries:
-                closing = (j + clen == seg_total) & (clen > 0)
-                out, obs_kv, pending = self._summary_chunk(
-                    xc,
-                    tok_valid,
-                    n[:b],
-                    j[:b],
-                    seg_total[:b],
-                    memory,
-                    seg_prefix if chunk_i == 0 else None,
-                    _PendingSummaries.head(pending, b),
-                    closing[:b],
-                    scales,
-                )
-                if return_state:
-                    chunk_kv.append((*obs_kv, clen))
-                    last_chunk = th.where(clen > 0, th.where(closing, -2, chunk_i), last_chunk)
-                n, j = n + closing.long(), th.where(closing, 0, j + clen)
-                seg_total = th.where(closing, s, seg_total)
-            else:
-                steps = t0[:b, None] + start[:b, None] + p
-                tok_episode = None if episode is None else episode[:b].gather(1, src)
-                out, kv_new = self._full_context_chunk(xc, tok_valid, steps, tok_episode, memory, scales)
-                memory.append(_MemoryBlock(kv_new[0], kv_new[1], tok_valid, steps, tok_episode))
-                memory.add_total(clen[:b])
-            outs.append(out.reshape(b * C, cfg.d_model))
-            rows, cols = tok_valid.nonzero(as_tuple=True)
-            gather_index[rows, start[rows] + cols] = offset + rows * C + cols
-            offset += b * C
-            start = start + clen
-            if cfg.tbptt_segments is not None and (chunk_i + 1) % cfg.tbptt_segments == 0:
-                memory.detach()
-                if pending is not None:
-                    pending = _PendingSummaries(pending.summaries.detach(), pending.valid, pending.n)
-        if pending is not None and return_state:  # the last summaries are only re-encoded when a state is wanted
-            self._append_summaries(memory, *self._reencode(pending.summaries, pending.n, memory, scales), pending.valid)
-        if not outs:
-            y = x.new_zeros(B, T, cfg.d_model)
-        else:
-            y = th.cat(outs)[gather_index]
-            y = y * (th.arange(T, device=dev) < lengths[:, None])[..., None]
-        new_state = None
-        if return_state:
-            new_state = self._state_from_memory(
-                memory, state, seg_prefix, chunk_kv, last_chunk, n, j, t0 + lengths, episode, lengths
-            )
+        key = (s, return_state, state_segment_length, x.shape[:2])
+        plan = None if plan_cache is None else plan_cache.get(key)
+        if plan is None:
+            plan = self._plan(x.shape, x.device, lengths, state, inner_episode_starts, s, return_state, state_segment_length)
+            if plan_cache is not None:
+                plan_cache[key] = plan
+        if plan.order is not None:
+            x, state = x[plan.order], _take_rows(state, plan.order)
+        y, new_state = self._execute(plan, x, state, scales, return_state)
+        if plan.order is not None:
+            y, new_state = y[plan.inverse], _take_rows(new_state, plan.inverse)
         return y, new_state
 
     def _chunks_per_row(self, lengths: th.Tensor, j: th.Tensor, seg_total: th.Tensor, s: int, return_state: bool) -> th.Tensor:
@@ -465,63 +430,152 @@ class MemoTransformer(nn.Module):
             chunks = chunks + ((lengths > 0) & (after_first >= 0) & (th.remainder(after_first, s) == 0)).long()
         return chunks
 
-    def _memory_from_state(self, state: MemoState | None, B: int, dev: th.device):
-        """The carried memory and the in-progress segment's KV, taken from an acting state."""
+    # ------------------------------------------------------------------ training path: the plan
+    def _plan(
+        self,
+        shape: th.Size,
+        dev: th.device,
+        lengths: th.Tensor | None,
+        state: MemoState | None,
+        inner_episode_starts: th.Tensor | None,
+        s: int,
+        return_state: bool,
+        state_segment_length: int | None,
+    ) -> _Plan:
+        """Validate the inputs of :meth:`forward_trials` and plan its chunks."""
+        cfg = self.config
+        B, T, _ = shape
+        lengths = th.full((B,), T, dtype=th.long, device=dev) if lengths is None else th.as_tensor(lengths, device=dev).long()
+        if lengths.shape != (B,) or (lengths < 0).any() or (lengths > T).any():
+            raise ValueError(f"lengths must be a ({B},) tensor with values in [0, {T}], got {lengths.tolist()}.")
+        if state is not None and state.batch_size != B:
+            raise ValueError(f"state holds {state.batch_size} envs but x has {B} rows.")
+        if cfg.uses_summaries and s <= cfg.l_sum:
+            raise ValueError(f"segment_length={s} must exceed l_sum={cfg.l_sum}.")
+        zeros = th.zeros(B, dtype=th.long, device=dev)
+        j = state.seg_len.clone() if state is not None else zeros.clone()
+        # The segment in progress in ``state`` closes at its own length; later ones at ``s``.
+        in_progress = state_segment_length if state_segment_length is not None else cfg.l_seg
+        seg_total = th.where(j > 0, in_progress, s) if cfg.uses_summaries else zeros
+        if cfg.uses_summaries and (j >= seg_total).any():
+            raise ValueError(f"state_segment_length={in_progress} is not above the state's segment fill {j.max().item()}.")
+
+        # Rows run chunk by chunk, a chunk being each row's next piece up to a segment close. Ragged rows
+        # need different numbers of chunks; sorted by that number, chunk c runs on a prefix of the rows
+        # only, instead of carrying finished rows along as padding.
+        chunks = self._chunks_per_row(lengths, j, seg_total, s, return_state)
+        order = th.argsort(chunks, descending=True, stable=True)
+        if bool((order == th.arange(B, device=dev)).all()):
+            order = None
+        else:
+            lengths, chunks, j, seg_total = lengths[order], chunks[order], j[order], seg_total[order]
+            state, inner_episode_starts = _take_rows(state, order), _take_rows(inner_episode_starts, order)
+        plan = _Plan(order=order, inverse=None if order is None else th.argsort(order), lengths=lengths)
+        active = (chunks[None, :] > th.arange(max(chunks.tolist(), default=0), device=dev)[:, None]).sum(1).tolist()
+        n = state.n_segments.clone() if state is not None else zeros.clone()
+        t0 = state.trial_step.clone() if state is not None else zeros.clone()
+        episode = None
+        if not cfg.inter_episode_attention:
+            starts = th.zeros(B, T, dtype=th.long, device=dev) if inner_episode_starts is None else inner_episode_starts.long()
+            episode = (state.episode[:, None] if state is not None else zeros[:, None]) + starts.cumsum(1)
+
+        memory, plan.prefix_valid = self._plan_memory_from_state(state, B, dev)
+        start = zeros.clone()
+        gather_index, offset = th.zeros(B, T, dtype=th.long, device=dev), 0
+        last_chunk = th.full((B,), -1, dtype=th.long, device=dev)  # -1: the state's segment, -2: closed
+        pending: _PendingSummaries | None = None  # metadata only: which rows, which segment
+        for chunk_i, b in enumerate(active):
+            remaining = lengths - start
+            clen = th.clamp(
+                th.minimum(remaining, seg_total - j if cfg.uses_summaries else th.full_like(remaining, cfg.l_seg)), min=0
+            )
+            C = int(clen.max()) if B > 0 else 0
+            if C == 0:
+                break
+            p = th.arange(C, device=dev)
+            tok_valid = p < clen[:b, None]  # (b, C)
+            src = th.clamp(start[:b, None] + p, max=T - 1)
+            chunk = _Chunk(b=b, C=C, src=src[..., None].expand(b, C, shape[-1]), clen=clen, blocks=memory.ids())
+            if cfg.uses_summaries:
+                closing = (j + clen == seg_total) & (clen > 0)
+                pending = self._plan_summary_chunk(
+                    chunk,
+                    tok_valid,
+                    n[:b],
+                    j[:b],
+                    seg_total[:b],
+                    memory,
+                    plan.prefix_valid if chunk_i == 0 else None,
+                    _PendingSummaries.head(pending, b),
+                    closing[:b],
+                )
+                last_chunk = th.where(clen > 0, th.where(closing, -2, chunk_i), last_chunk)
+                n, j = n + closing.long(), th.where(closing, 0, j + clen)
+                seg_total = th.where(closing, s, seg_total)
+            else:
+                steps = t0[:b, None] + start[:b, None] + p
+                tok_episode = None if episode is None else episode[:b].gather(1, src)
+                self._plan_full_context_chunk(chunk, tok_valid, steps, tok_episode, memory)
+                chunk.obs_id = memory.append(_MemoryBlock(tok_valid, steps, tok_episode))
+                memory.add_total(clen[:b])
+            rows, cols = tok_valid.nonzero(as_tuple=True)
+            gather_index[rows, start[rows] + cols] = offset + rows * C + cols
+            offset += b * C
+            start = start + clen
+            chunk.detach = cfg.tbptt_segments is not None and (chunk_i + 1) % cfg.tbptt_segments == 0
+            plan.chunks.append(chunk)
+        plan.gather_index = gather_index
+        plan.length_mask = (th.arange(T, device=dev) < lengths[:, None])[..., None]
+        plan.memory, plan.pending, plan.last_chunk, plan.n, plan.j = memory, pending, last_chunk, n, j
+        plan.trial_step, plan.episode = t0 + lengths, episode
+        return plan
+
+    def _plan_memory_from_state(self, state: MemoState | None, B: int, dev: th.device):
+        """The memory metadata of an acting state (block 0), and which of its in-progress segment's slots are held."""
         cfg = self.config
         window = cfg.l_sum if cfg.variant == "rmt" else cfg.memory_budget
         if state is None:
             return _TrainingMemory(window, th.zeros(B, dtype=th.long, device=dev)), None
-        copy = th.is_grad_enabled()  # the state may be updated in place later; keep the graph's inputs intact
-        S = state.seg_capacity
         index = state.memory_slots()
-        ks = [state.k[i][:, :, S:] for i in range(cfg.n_layers)]
-        vs = [state.v[i][:, :, S:] for i in range(cfg.n_layers)]
-        if copy:
-            ks, vs = [k.clone() for k in ks], [v.clone() for v in vs]
-        episode = None if state.slot_episode is None else state.slot_episode[:, S:]
+        episode = None if state.slot_episode is None else state.slot_episode[:, state.seg_capacity :]
         memory = _TrainingMemory(window, state.mem_written.clone())
-        memory.blocks.append(_MemoryBlock(ks, vs, index >= 0, index, episode))
-        seg_prefix = None
+        memory.append(_MemoryBlock(index >= 0, index, episode))
+        prefix_valid = None
         if cfg.uses_summaries and int(state.seg_len.max()) > 0:
-            P = int(state.seg_len.max())
-            pk = [state.k[i][:, :, :P].clone() if copy else state.k[i][:, :, :P] for i in range(cfg.n_layers)]
-            pv = [state.v[i][:, :, :P].clone() if copy else state.v[i][:, :, :P] for i in range(cfg.n_layers)]
-            seg_prefix = (pk, pv, th.arange(P, device=dev) < state.seg_len[:, None])
-        return memory, seg_prefix
+            prefix_valid = th.arange(int(state.seg_len.max()), device=dev) < state.seg_len[:, None]
+        return memory, prefix_valid
 
-    def _summary_chunk(
+    def _plan_summary_chunk(
         self,
-        xc: th.Tensor,
+        chunk: _Chunk,
         tok_valid: th.Tensor,
         n: th.Tensor,
         j: th.Tensor,
         seg_total: th.Tensor,
         memory: _TrainingMemory,
-        seg_prefix: tuple[list[th.Tensor], list[th.Tensor], th.Tensor] | None,
+        prefix_valid: th.Tensor | None,
         pending: _PendingSummaries | None,
         closing: th.Tensor,
-        scales: list[float | None] | None,
-    ) -> tuple[th.Tensor, tuple[list[th.Tensor], list[th.Tensor]], _PendingSummaries | None]:
+    ) -> _PendingSummaries | None:
         """
-        One segment (or the rest of one) for memo/rmt: ``[new summaries ; obs ; queries]`` over the memory.
+        Plan one segment (or the rest of one) for memo/rmt: ``[new summaries ; obs ; queries]`` over the memory.
 
         The previous segment's summaries are re-encoded as the first tokens of this forward rather than
         in a pass of their own: they attend only to the older memory and to each other, so their KV is
         exactly that of a separate re-encoding, and the observations after them see them as memory.
         """
         cfg, l_sum = self.config, self.config.l_sum
-        B, C, _ = xc.shape
-        dev = xc.device
+        B, C = tok_valid.shape
+        dev = tok_valid.device
         p, qk = th.arange(C, device=dev), th.arange(l_sum, device=dev)
         base = self._base_position(n)
         P = 0 if pending is None else l_sum
-        parts, positions = [], []
+        positions = []
         if pending is not None:
-            parts.append(pending.summaries)
             positions.append((pending.n * l_sum)[:, None] + qk if cfg.variant == "memo" else qk.expand(B, l_sum))
-        parts += [xc, self.summary_queries.expand(B, l_sum, -1)]
         positions += [base[:, None] + j[:, None] + p, (base + seg_total)[:, None] + qk]
-        tokens, positions = th.cat(parts, dim=1), th.cat(positions, dim=1)
+        chunk.cos, chunk.sin = rope_angles(th.cat(positions, dim=1), cfg.head_dim, cfg.rope_base)
+        chunk.P, chunk.prefix = P, prefix_valid is not None
         Q = P + C + l_sum
 
         # Keys: [memory | in-progress segment prefix | new summaries | chunk obs | queries]. Summary rows see the
@@ -540,8 +594,8 @@ class MemoTransformer(nn.Module):
                 old_for_summaries = valid & (index >= total[:, None] - memory.window)
             old_for_rest = valid if memory.window is None else valid & (index >= total_after[:, None] - memory.window)
             key_parts.append(th.where(is_summary[None, :, None], old_for_summaries[:, None, :], old_for_rest[:, None, :]))
-        if seg_prefix is not None:
-            key_parts.append(seg_prefix[2][:B, None, :].expand(B, Q, -1) & ~is_summary[None, :, None])
+        if prefix_valid is not None:
+            key_parts.append(prefix_valid[:B, None, :].expand(B, Q, -1) & ~is_summary[None, :, None])
         if pending is not None:
             new_index = total[:, None] + qk
             new_ok = pending.valid[:, None].expand(B, l_sum)
@@ -555,38 +609,125 @@ class MemoTransformer(nn.Module):
         obs_keys = (ii[:, None] >= P + p[None, :]) & tok_valid[:, None, :] & ~is_summary[:, None]
         obs_keys = obs_keys | (ii[:, None] == P + p[None, :])
         query_keys = (ii[:, None] >= P + C + qk[None, :]).expand(B, Q, l_sum)
-        mask = th.cat([*key_parts, obs_keys, query_keys], dim=-1)[:, None]  # (B, 1, Q, K)
-
-        kvs = []
-        for i in range(cfg.n_layers):
-            mk, mv = memory.kv(i, B)
-            if seg_prefix is not None:
-                pk, pv = seg_prefix[0][i][:B], seg_prefix[1][i][:B]
-                mk = pk if mk is None else th.cat([mk, pk], dim=2)
-                mv = pv if mv is None else th.cat([mv, pv], dim=2)
-            kvs.append(ConcatKV(mk, mv))
-        out = self._run(tokens, positions, mask, kvs, scales)
-        kv_new = self._new_kv(kvs, B, Q, dev, xc.dtype)
+        chunk.mask = th.cat([*key_parts, obs_keys, query_keys], dim=-1)[:, None]  # (B, 1, Q, K)
 
         if pending is not None:
-            self._append_summaries(memory, [k[:, :, :P] for k in kv_new[0]], [v[:, :, :P] for v in kv_new[1]], pending.valid)
-        obs_kv = ([k[:, :, P : P + C] for k in kv_new[0]], [v[:, :, P : P + C] for v in kv_new[1]])
-        new_pending = None
-        if closing.any():
-            if cfg.direct_kv:
-                q_kv = ([k[:, :, P + C :] for k in kv_new[0]], [v[:, :, P + C :] for v in kv_new[1]])
-                self._append_summaries(memory, *q_kv, closing)
+            chunk.pending_id = self._plan_append_summaries(memory, pending.valid)
+        if not closing.any():
+            return None
+        if cfg.direct_kv:
+            chunk.query_id = self._plan_append_summaries(memory, closing)
+            return None
+        chunk.summaries = True
+        return _PendingSummaries(None, closing, n)
+
+    def _plan_append_summaries(self, memory: _TrainingMemory, valid: th.Tensor) -> int:
+        """Plan one summary block in the memory for the rows in ``valid``; return its id."""
+        l_sum = self.config.l_sum
+        index = memory.total[: len(valid), None] + th.arange(l_sum, device=valid.device)
+        memory.add_total(l_sum * valid.long())
+        return memory.append(_MemoryBlock(valid[:, None].expand(-1, l_sum), index))
+
+    def _plan_full_context_chunk(
+        self, chunk: _Chunk, tok_valid: th.Tensor, steps: th.Tensor, tok_episode: th.Tensor | None, memory: _TrainingMemory
+    ) -> None:
+        """Plan a chunk of fct: every earlier token is memory (windowed and episode-masked if configured)."""
+        cfg = self.config
+        B, C = tok_valid.shape
+        p = th.arange(C, device=tok_valid.device)
+        chunk_keys = (p[:, None] >= p[None, :]) & tok_valid[:, None, :]
+        key_steps, key_parts = steps, []
+        if memory.blocks:
+            valid, index, episode = memory.meta(B)
+            key_parts.append(valid[:, None, :].expand(B, C, -1))
+            key_steps = th.cat([index, steps], dim=1)
+            key_episode = None if tok_episode is None else th.cat([episode, tok_episode], dim=1)
+        else:
+            key_episode = tok_episode
+        mask = th.cat([*key_parts, chunk_keys.expand(B, C, C)], dim=-1)
+        if cfg.memory_budget is not None:
+            mask = mask & (key_steps[:, None, :] > steps[:, :, None] - cfg.memory_budget)
+        if key_episode is not None:
+            mask = mask & (key_episode[:, None, :] == tok_episode[:, :, None])
+        mask = mask | th.cat([th.zeros_like(mask[..., : mask.shape[-1] - C]), (p[:, None] == p[None, :]).expand(B, C, C)], -1)
+        chunk.mask = mask[:, None]
+        chunk.cos, chunk.sin = rope_angles(steps, cfg.head_dim, cfg.rope_base)
+
+    # ------------------------------------------------------------------ training path: the run
+    def _execute(
+        self, plan: _Plan, x: th.Tensor, state: MemoState | None, scales: list[float | None] | None, return_state: bool
+    ) -> tuple[th.Tensor, MemoState | None]:
+        """Run a plan on rows sorted as planned: the weight-dependent part of :meth:`forward_trials`."""
+        cfg, l_sum, L = self.config, self.config.l_sum, self.config.n_layers
+        B, T, d = x.shape
+        kv, prefix_kv = self._state_kv(plan, state)  # kv: memory block id -> per-layer keys, values
+        outs, chunk_kv, summaries = [], [], None
+        for chunk in plan.chunks:
+            b, C, P = chunk.b, chunk.C, chunk.P
+            xc = x[:b].gather(1, chunk.src)
+            if cfg.uses_summaries:
+                parts = [summaries[:b]] if P else []
+                tokens = th.cat([*parts, xc, self.summary_queries.expand(b, l_sum, -1)], dim=1)
             else:
-                new_pending = _PendingSummaries(out[:, P + C :], closing, n)
-        return out[:, P : P + C], obs_kv, new_pending
+                tokens = xc
+            kvs = []
+            for i in range(L):
+                ks = [kv[block][0][i][:b] for block in chunk.blocks]
+                vs = [kv[block][1][i][:b] for block in chunk.blocks]
+                if chunk.prefix:
+                    ks.append(prefix_kv[0][i][:b])
+                    vs.append(prefix_kv[1][i][:b])
+                kvs.append(ConcatKV(_cat_keys(ks), _cat_keys(vs)))
+            out = self._run_rotated(tokens, chunk.cos, chunk.sin, chunk.mask, kvs, scales)
+            new_k, new_v = self._new_kv(kvs, b, tokens.shape[1], x.device, x.dtype)
+            if not cfg.uses_summaries:
+                kv[chunk.obs_id] = (new_k, new_v)
+                outs.append(out.reshape(b * C, d))
+            else:
+                if chunk.pending_id is not None:
+                    kv[chunk.pending_id] = ([k[:, :, :P] for k in new_k], [v[:, :, :P] for v in new_v])
+                if chunk.query_id is not None:
+                    kv[chunk.query_id] = ([k[:, :, P + C :] for k in new_k], [v[:, :, P + C :] for v in new_v])
+                if return_state:
+                    chunk_kv.append(([k[:, :, P : P + C] for k in new_k], [v[:, :, P : P + C] for v in new_v], chunk.clen))
+                if chunk.summaries:
+                    summaries = out[:, P + C :]
+                outs.append(out[:, P : P + C].reshape(b * C, d))
+            if chunk.detach:
+                kv = {block: ([k.detach() for k in ks], [v.detach() for v in vs]) for block, (ks, vs) in kv.items()}
+                summaries = None if summaries is None else summaries.detach()
+        y = th.cat(outs)[plan.gather_index] * plan.length_mask if outs else x.new_zeros(B, T, d)
+        if not return_state:
+            return y, None
+        memory = plan.memory.with_kv(kv)
+        if plan.pending is not None:  # the last summaries are only re-encoded when a state is wanted
+            self._append_summaries(memory, *self._reencode(summaries, plan.pending.n, memory, scales), plan.pending.valid)
+        seg_prefix = None if prefix_kv is None else (*prefix_kv, plan.prefix_valid)
+        new_state = self._state_from_memory(
+            memory, state, seg_prefix, chunk_kv, plan.last_chunk, plan.n, plan.j, plan.trial_step, plan.episode, plan.lengths
+        )
+        return y, new_state
+
+    def _state_kv(self, plan: _Plan, state: MemoState | None):
+        """The keys and values of an acting state's memory (block 0) and of its in-progress segment."""
+        if state is None:
+            return {}, None
+        L, S = self.config.n_layers, state.seg_capacity
+        # Copied under autograd: the state may be updated in place later; the graph's inputs must stay intact.
+        take = (lambda t: t.clone()) if th.is_grad_enabled() else (lambda t: t)
+        kv = {0: ([take(state.k[i][:, :, S:]) for i in range(L)], [take(state.v[i][:, :, S:]) for i in range(L)])}
+        if plan.prefix_valid is None:
+            return kv, None
+        P = plan.prefix_valid.shape[1]
+        return kv, ([take(state.k[i][:, :, :P]) for i in range(L)], [take(state.v[i][:, :, :P]) for i in range(L)])
 
     @staticmethod
     def _append_summaries(memory: _TrainingMemory, new_k, new_v, valid: th.Tensor) -> None:
-        """Add one summary block to the memory for the rows in ``valid``."""
+        """Add one summary block, with its keys and values, to the memory for the rows in ``valid``."""
         l_sum = new_k[0].shape[2]
         index = memory.total[: len(valid), None] + th.arange(l_sum, device=valid.device)
         memory.add_total(l_sum * valid.long())
-        memory.append(_MemoryBlock(new_k, new_v, valid[:, None].expand(-1, l_sum), index))
+        memory.append(_MemoryBlock(valid[:, None].expand(-1, l_sum), index, k=new_k, v=new_v))
 
     def _reencode(
         self, summaries: th.Tensor, n: th.Tensor, memory: _TrainingMemory, scales: list[float | None] | None
@@ -605,38 +746,6 @@ class MemoTransformer(nn.Module):
         positions = (n * l_sum)[:, None] + qk if cfg.variant == "memo" else qk.expand(B, l_sum)
         self._run(summaries, positions, mask[:, None], kvs, scales)
         return self._new_kv(kvs, B, l_sum, dev, summaries.dtype)
-
-    def _full_context_chunk(
-        self,
-        xc: th.Tensor,
-        tok_valid: th.Tensor,
-        steps: th.Tensor,
-        tok_episode: th.Tensor | None,
-        memory: _TrainingMemory,
-        scales: list[float | None] | None,
-    ) -> tuple[th.Tensor, tuple[list[th.Tensor], list[th.Tensor]]]:
-        """A chunk of fct: every earlier token is memory (windowed and episode-masked if configured)."""
-        cfg = self.config
-        B, C, _ = xc.shape
-        p = th.arange(C, device=xc.device)
-        chunk_keys = (p[:, None] >= p[None, :]) & tok_valid[:, None, :]
-        key_steps, key_parts = steps, []
-        if memory.blocks:
-            valid, index, episode = memory.meta(B)
-            key_parts.append(valid[:, None, :].expand(B, C, -1))
-            key_steps = th.cat([index, steps], dim=1)
-            key_episode = None if tok_episode is None else th.cat([episode, tok_episode], dim=1)
-        else:
-            key_episode = tok_episode
-        mask = th.cat([*key_parts, chunk_keys.expand(B, C, C)], dim=-1)
-        if cfg.memory_budget is not None:
-            mask = mask & (key_steps[:, None, :] > steps[:, :, None] - cfg.memory_budget)
-        if key_episode is not None:
-            mask = mask & (key_episode[:, None, :] == tok_episode[:, :, None])
-        mask = mask | th.cat([th.zeros_like(mask[..., : mask.shape[-1] - C]), (p[:, None] == p[None, :]).expand(B, C, C)], -1)
-        kvs = [ConcatKV(*memory.kv(i, B)) for i in range(cfg.n_layers)]
-        out = self._run(xc, steps, mask[:, None], kvs, scales)
-        return out, self._new_kv(kvs, B, C, xc.device, xc.dtype)
 
     def _new_kv(self, kvs: list[ConcatKV], B: int, q: int, dev: th.device, dtype: th.dtype):
         """The new tokens' KV per layer (zeros for a block dropped by depth dropout: never read in this call)."""
