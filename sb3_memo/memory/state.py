@@ -14,7 +14,6 @@ the newest token evicts the oldest, and positions are never re-indexed.
 
 from __future__ import annotations
 
-import copy
 from collections.abc import Sequence
 
 import torch as th
@@ -219,7 +218,10 @@ class MemoState:
         return MemoState(self.config, self.k.to(device), self.v.to(device), counters, slot_episode)
 
     def clone(self) -> MemoState:
-        return copy.deepcopy(self)
+        """A copy (the config is shared, as in :meth:`select`)."""
+        counters = {name: getattr(self, name).clone() for name in self.COUNTERS}
+        slot_episode = None if self.slot_episode is None else self.slot_episode.clone()
+        return MemoState(self.config, self.k.clone(), self.v.clone(), counters, slot_episode)
 
     def __repr__(self) -> str:
         return (
