@@ -121,3 +121,18 @@ def test_a_cached_plan_gives_the_same_outputs_and_gradients(variant):
         for name in ("seg_len", "mem_len", "mem_written", "n_segments", "trial_step"):
             assert th.equal(getattr(got[3], name), getattr(fresh[3], name))
         th.testing.assert_close(got[3].k, fresh[3].k, atol=0, rtol=0)
+
+
+@pytest.mark.parametrize("variant", ["memo", "fct"])
+def test_selected_outputs_equal_the_full_outputs_at_those_steps(variant):
+    th.manual_seed(0)
+    model = MemoTransformer(MemoConfig(d_model=D, n_layers=1, n_heads=H, d_ff=32, l_seg=5, l_sum=2, variant=variant)).train()
+    lengths = th.tensor([3, 17, 0, 9, 12])
+    x = th.randn(len(lengths), int(lengths.max()), D)
+    inside = th.arange(x.shape[1]) < lengths[:, None]
+    select = inside & (th.rand(inside.shape) < 0.6)
+    full, _ = model.forward_trials(x, lengths, segment_length=4)
+    picked, _ = model.forward_trials(x, lengths, segment_length=4, select=select)
+    th.testing.assert_close(picked, full[select], atol=0, rtol=0)
+    with pytest.raises(ValueError, match="within each row's length"):
+        model.forward_trials(x, lengths, segment_length=4, select=~inside)

@@ -343,11 +343,17 @@ class MemoActorCriticPolicy(ActorCriticPolicy):
             # k = 0: the whole prefix under no_grad; k > 0: from the segment boundary k segments before the loss steps.
             grad_start = rows.loss_start.clone() if k == 0 else th.clamp(rows.loss_start // s - k, min=0) * s
         if int(grad_start.max()) == 0:
-            y, _ = core.forward_trials(
-                x, rows.lengths, state=init_state, inner_episode_starts=inner, segment_length=s, plan_cache=plans
-            )
             t = th.arange(T, device=x.device)
-            return y[(t >= rows.loss_start[:, None]) & (t < rows.lengths[:, None])]
+            loss_steps = (t >= rows.loss_start[:, None]) & (t < rows.lengths[:, None])
+            return core.forward_trials(
+                x,
+                rows.lengths,
+                state=init_state,
+                inner_episode_starts=inner,
+                segment_length=s,
+                plan_cache=plans,
+                select=loss_steps,
+            )[0]
         with th.no_grad():
             _, prefix_state = core.forward_trials(
                 x.detach(), grad_start, inner_episode_starts=inner, segment_length=s, return_state=True, plan_cache=plans
@@ -358,7 +364,7 @@ class MemoActorCriticPolicy(ActorCriticPolicy):
         src = th.clamp(grad_start[:, None] + t, max=T - 1)
         x_rest = x.gather(1, src[..., None].expand(R, width, x.shape[-1]))
         inner_rest = None if inner is None else inner.gather(1, src)
-        y, _ = core.forward_trials(
+        return core.forward_trials(
             x_rest,
             rest,
             state=prefix_state,
@@ -366,8 +372,8 @@ class MemoActorCriticPolicy(ActorCriticPolicy):
             segment_length=s,
             state_segment_length=s,
             plan_cache=plans,
-        )
-        return y[(t >= (rows.loss_start - grad_start)[:, None]) & (t < rest[:, None])]
+            select=(t >= (rows.loss_start - grad_start)[:, None]) & (t < rest[:, None]),
+        )[0]
 
     def evaluate_actions(
         self, obs: PyTorchObs, actions: th.Tensor, lstm_states: MemoRows, episode_starts: th.Tensor | None = None

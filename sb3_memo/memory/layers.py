@@ -67,32 +67,45 @@ def rope_angles(positions: th.Tensor, head_dim: int, base: float) -> tuple[th.Te
     """
     Cos/sin tables for arbitrary per-token positions (Memo positions are not ``arange``).
 
+    Full width, in the layout :func:`apply_rope` uses: ``cos`` repeats each frequency's cosine over both
+    halves of a head, ``sin`` holds ``-sin`` on the first half and ``sin`` on the second.
+
     :param positions: ``(B, T)`` integer positions.
     :param head_dim: Attention head dimension (even).
     :param base: RoPE frequency base.
-    :return: ``cos, sin`` of shape ``(B, 1, T, head_dim // 2)``.
+    :return: ``cos, sin`` of shape ``(B, 1, T, head_dim)``.
     """
-    angles = positions.to(th.float32)[:, None, :, None] * _inverse_frequencies(
-        head_dim, base, positions.device
-    )  # (B, 1, T, hd/2)
-    return angles.cos(), angles.sin()
+    inv_freq, sign = _rope_tables(head_dim, base, positions.device)
+    angles = positions.to(th.float32)[:, None, :, None] * inv_freq  # (B, 1, T, hd)
+    return angles.cos(), angles.sin() * sign
 
 
-_INV_FREQ: dict[tuple[int, float, th.device], th.Tensor] = {}
+_ROPE_TABLES: dict[tuple[int, float, th.device], tuple[th.Tensor, th.Tensor]] = {}
 
 
-def _inverse_frequencies(head_dim: int, base: float, device: th.device) -> th.Tensor:
-    # Cached: the acting path computes positions every step and this table never changes.
+def _rope_tables(head_dim: int, base: float, device: th.device) -> tuple[th.Tensor, th.Tensor]:
+    # Cached: the acting path computes positions every step and these tables never change.
     key = (head_dim, base, device)
-    if key not in _INV_FREQ:
-        _INV_FREQ[key] = base ** (-th.arange(0, head_dim, 2, device=device, dtype=th.float32) / head_dim)
-    return _INV_FREQ[key]
+    if key not in _ROPE_TABLES:
+        inv_freq = base ** (-th.arange(0, head_dim, 2, device=device, dtype=th.float32) / head_dim)
+        sign = th.ones(head_dim, device=device)
+        sign[: head_dim // 2] = -1
+        _ROPE_TABLES[key] = (th.cat([inv_freq, inv_freq]), sign)
+    return _ROPE_TABLES[key]
+
+
+def _swap_halves(x: th.Tensor) -> th.Tensor:
+    x1, x2 = x.chunk(2, dim=-1)
+    return th.cat([x2, x1], dim=-1)
 
 
 def apply_rope(x: th.Tensor, cos: th.Tensor, sin: th.Tensor) -> th.Tensor:
-    """Rotate ``(B, H, T, hd)`` queries or keys by their positions (rotate-half convention)."""
-    x1, x2 = x.chunk(2, dim=-1)
-    return th.cat([x1 * cos - x2 * sin, x1 * sin + x2 * cos], dim=-1).to(x.dtype)
+    """
+    Rotate ``(B, H, T, hd)`` queries or keys by their positions (rotate-half convention).
+
+    With the tables of :func:`rope_angles`, ``[x1, x2] -> [x1 cos - x2 sin, x2 cos + x1 sin]``.
+    """
+    return (x * cos + _swap_halves(x) * sin).to(x.dtype)
 
 
 def attend(q: th.Tensor, k: th.Tensor, v: th.Tensor, mask: th.Tensor, dropout_p: float = 0.0) -> th.Tensor:
@@ -314,10 +327,9 @@ class _BlockFunction(th.autograd.Function):
             g_k = g_k + g_k_new
         if g_v_new is not None:
             g_v = g_v + g_v_new
-        # RoPE: rotated = [x1 cos - x2 sin, x1 sin + x2 cos]
+        # RoPE: rotated = x * cos + swap(x) * sin, and swapping halves is its own transpose.
         g_rot = th.stack([g_q, g_k])
-        g1, g2 = g_rot.chunk(2, dim=-1)
-        g_qk = th.cat([g1 * cos + g2 * sin, g2 * cos - g1 * sin], dim=-1)
+        g_qk = g_rot * cos + _swap_halves(g_rot * sin)
         g_qkv = th.cat([g_qk, g_v[None]]).permute(1, 3, 0, 2, 4).reshape(B, T, 3 * C)
         g_h1, g_w_qkv = _linear_backward(g_qkv, t["h1"], w_qkv)
         g_x_norm, g_w_attn_norm = _rms_norm_backward(g_h1, t["x"], w_attn_norm, block.attn_norm.eps)

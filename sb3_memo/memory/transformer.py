@@ -141,6 +141,7 @@ class _Plan:
     prefix_valid: th.Tensor | None = None  # (B, P) held slots of the state's in-progress segment
     gather_index: th.Tensor | None = None  # (B, T) each step's output among the chunks' outputs
     length_mask: th.Tensor | None = None  # (B, T, 1)
+    select_index: th.Tensor | None = None  # (N,) the selected steps' outputs among the chunks' outputs
     # For the state after the rows (return_state):
     memory: _TrainingMemory | None = None
     pending: _PendingSummaries | None = None
@@ -373,6 +374,7 @@ class MemoTransformer(nn.Module):
         return_state: bool = False,
         state_segment_length: int | None = None,
         plan_cache: dict | None = None,
+        select: th.Tensor | None = None,
     ) -> tuple[th.Tensor, MemoState | None]:
         """
         The training and refresh path: rows of whole trials, segment by segment, with gradients
@@ -398,22 +400,29 @@ class MemoTransformer(nn.Module):
             came from a ``forward_trials`` call at that length).
         :param plan_cache: A dict owned by the caller for rows that do not change between calls: the
             same lengths, state counters and inner-episode starts (only the values of ``x`` and of the
-            state's keys and values may differ).
-        :return: ``(B, T, d_model)`` outputs (zero past each row's length) and the state or ``None``.
+            state's keys and values may differ; ``select`` too).
+        :param select: ``(B, T)`` bool, the steps whose outputs are wanted (within each row's length):
+            they are returned as ``(N, d_model)``, row by row, instead of the whole ``(B, T, d_model)``.
+        :return: ``(B, T, d_model)`` outputs (zero past each row's length), or the selected ``(N, d_model)``,
+            and the state or ``None``.
         """
         s = segment_length if segment_length is not None else self.draw_segment_length()
         scales = self._depth_scales()
-        key = (s, return_state, state_segment_length, x.shape[:2])
+        key = (s, return_state, state_segment_length, x.shape[:2], select is None)
         plan = None if plan_cache is None else plan_cache.get(key)
         if plan is None:
-            plan = self._plan(x.shape, x.device, lengths, state, inner_episode_starts, s, return_state, state_segment_length)
+            plan = self._plan(
+                x.shape, x.device, lengths, state, inner_episode_starts, s, return_state, state_segment_length, select
+            )
             if plan_cache is not None:
                 plan_cache[key] = plan
         if plan.order is not None:
             x, state = x[plan.order], _take_rows(state, plan.order)
         y, new_state = self._execute(plan, x, state, scales, return_state)
         if plan.order is not None:
-            y, new_state = y[plan.inverse], _take_rows(new_state, plan.inverse)
+            # Selected outputs come in the callers' row order already (see _plan).
+            y = y if select is not None else y[plan.inverse]
+            new_state = _take_rows(new_state, plan.inverse)
         return y, new_state
 
     def _chunks_per_row(self, lengths: th.Tensor, j: th.Tensor, seg_total: th.Tensor, s: int, return_state: bool) -> th.Tensor:
@@ -441,6 +450,7 @@ class MemoTransformer(nn.Module):
         s: int,
         return_state: bool,
         state_segment_length: int | None,
+        select: th.Tensor | None = None,
     ) -> _Plan:
         """Validate the inputs of :meth:`forward_trials` and plan its chunks."""
         cfg = self.config
@@ -526,6 +536,12 @@ class MemoTransformer(nn.Module):
             plan.chunks.append(chunk)
         plan.gather_index = gather_index
         plan.length_mask = (th.arange(T, device=dev) < lengths[:, None])[..., None]
+        if select is not None:
+            select = th.as_tensor(select, device=dev).bool()
+            inside = plan.length_mask[..., 0] if order is None else plan.length_mask[plan.inverse, :, 0]
+            if select.shape != (B, T) or (select & ~inside).any():
+                raise ValueError(f"select must be a ({B}, {T}) bool tensor within each row's length.")
+            plan.select_index = (gather_index if order is None else gather_index[plan.inverse])[select]
         plan.memory, plan.pending, plan.last_chunk, plan.n, plan.j = memory, pending, last_chunk, n, j
         plan.trial_step, plan.episode = t0 + lengths, episode
         return plan
@@ -696,7 +712,10 @@ class MemoTransformer(nn.Module):
             if chunk.detach:
                 kv = {block: ([k.detach() for k in ks], [v.detach() for v in vs]) for block, (ks, vs) in kv.items()}
                 summaries = None if summaries is None else summaries.detach()
-        y = th.cat(outs)[plan.gather_index] * plan.length_mask if outs else x.new_zeros(B, T, d)
+        if plan.select_index is not None:
+            y = th.cat(outs)[plan.select_index] if outs else x.new_zeros(0, d)
+        else:
+            y = th.cat(outs)[plan.gather_index] * plan.length_mask if outs else x.new_zeros(B, T, d)
         if not return_state:
             return y, None
         memory = plan.memory.with_kv(kv)
