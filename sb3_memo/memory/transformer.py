@@ -418,7 +418,7 @@ class MemoTransformer(nn.Module):
                 plan_cache[key] = plan
         if plan.order is not None:
             x, state = x[plan.order], _take_rows(state, plan.order)
-        y, new_state = self._execute(plan, x, state, scales, return_state)
+        y, new_state = self._execute(plan, x, state, scales, return_state, state_is_copy=plan.order is not None)
         if plan.order is not None:
             # Selected outputs come in the callers' row order already (see _plan).
             y = y if select is not None else y[plan.inverse]
@@ -671,12 +671,19 @@ class MemoTransformer(nn.Module):
 
     # ------------------------------------------------------------------ training path: the run
     def _execute(
-        self, plan: _Plan, x: th.Tensor, state: MemoState | None, scales: list[float | None] | None, return_state: bool
+        self,
+        plan: _Plan,
+        x: th.Tensor,
+        state: MemoState | None,
+        scales: list[float | None] | None,
+        return_state: bool,
+        state_is_copy: bool = False,
     ) -> tuple[th.Tensor, MemoState | None]:
         """Run a plan on rows sorted as planned: the weight-dependent part of :meth:`forward_trials`."""
         cfg, l_sum, L = self.config, self.config.l_sum, self.config.n_layers
         B, T, d = x.shape
-        kv, prefix_kv = self._state_kv(plan, state)  # kv: memory block id -> per-layer keys, values
+        # kv: memory block id -> per-layer keys and values
+        kv, prefix_kv = self._state_kv(plan, state, copy=th.is_grad_enabled() and not state_is_copy)
         outs, chunk_kv, summaries = [], [], None
         for chunk in plan.chunks:
             b, C, P = chunk.b, chunk.C, chunk.P
@@ -727,13 +734,17 @@ class MemoTransformer(nn.Module):
         )
         return y, new_state
 
-    def _state_kv(self, plan: _Plan, state: MemoState | None):
-        """The keys and values of an acting state's memory (block 0) and of its in-progress segment."""
+    def _state_kv(self, plan: _Plan, state: MemoState | None, copy: bool):
+        """
+        The keys and values of an acting state's memory (block 0) and of its in-progress segment.
+
+        ``copy`` under autograd: the caller's state may be updated in place later, and the graph's inputs
+        must stay intact (a state sorted for the call is already a copy).
+        """
         if state is None:
             return {}, None
         L, S = self.config.n_layers, state.seg_capacity
-        # Copied under autograd: the state may be updated in place later; the graph's inputs must stay intact.
-        take = (lambda t: t.clone()) if th.is_grad_enabled() else (lambda t: t)
+        take = (lambda t: t.clone()) if copy else (lambda t: t)
         kv = {0: ([take(state.k[i][:, :, S:]) for i in range(L)], [take(state.v[i][:, :, S:]) for i in range(L)])}
         if plan.prefix_valid is None:
             return kv, None
