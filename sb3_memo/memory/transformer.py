@@ -152,6 +152,11 @@ class _Plan:
     episode: th.Tensor | None = None
 
 
+def _head(t: th.Tensor, rows: int) -> th.Tensor:
+    # Slicing all rows is a no-op, but under autograd it would still add a node to the graph.
+    return t if t.shape[0] == rows else t[:rows]
+
+
 def _cat_keys(parts: list[th.Tensor]) -> th.Tensor | None:
     if not parts:
         return None
@@ -687,19 +692,19 @@ class MemoTransformer(nn.Module):
         outs, chunk_kv, summaries = [], [], None
         for chunk in plan.chunks:
             b, C, P = chunk.b, chunk.C, chunk.P
-            xc = x[:b].gather(1, chunk.src)
+            xc = _head(x, b).gather(1, chunk.src)
             if cfg.uses_summaries:
-                parts = [summaries[:b]] if P else []
+                parts = [_head(summaries, b)] if P else []
                 tokens = th.cat([*parts, xc, self.summary_queries.expand(b, l_sum, -1)], dim=1)
             else:
                 tokens = xc
             kvs = []
             for i in range(L):
-                ks = [kv[block][0][i][:b] for block in chunk.blocks]
-                vs = [kv[block][1][i][:b] for block in chunk.blocks]
+                ks = [_head(kv[block][0][i], b) for block in chunk.blocks]
+                vs = [_head(kv[block][1][i], b) for block in chunk.blocks]
                 if chunk.prefix:
-                    ks.append(prefix_kv[0][i][:b])
-                    vs.append(prefix_kv[1][i][:b])
+                    ks.append(_head(prefix_kv[0][i], b))
+                    vs.append(_head(prefix_kv[1][i], b))
                 kvs.append(ConcatKV(_cat_keys(ks), _cat_keys(vs)))
             out = self._run_rotated(tokens, chunk.cos, chunk.sin, chunk.mask, kvs, scales)
             new_k, new_v = self._new_kv(kvs, b, tokens.shape[1], x.device, x.dtype)
