@@ -5,6 +5,7 @@ from __future__ import annotations
 import gymnasium as gym
 import numpy as np
 import pytest
+import torch as th
 from gymnasium import spaces
 from stable_baselines3 import PPO
 from stable_baselines3.common.env_util import make_vec_env
@@ -83,6 +84,17 @@ def test_cartpole_no_vel_reaches_450(tmp_path):
     ``enable_critic_lstm=True``, ``VecNormalize`` without reward normalisation). Measured results and run times:
     the MemoPPO docs page ("Learning checks").
     """
+    # One thread: the result is then the same from run to run on a machine (with more, the order of float sums
+    # changes, and so does the trajectory of this noisy run); one thread is also the fastest at these sizes.
+    threads = th.get_num_threads()
+    th.set_num_threads(1)
+    try:
+        _train_and_evaluate_cartpole_no_vel(tmp_path)
+    finally:
+        th.set_num_threads(threads)
+
+
+def _train_and_evaluate_cartpole_no_vel(tmp_path) -> None:
     import rl_zoo3.import_envs  # noqa: F401  (registers CartPoleNoVel-v1)
     from stable_baselines3.common.callbacks import EvalCallback
     from stable_baselines3.common.utils import LinearSchedule
