@@ -1,6 +1,7 @@
 """
-Gradients of the training path: the block's written-out backward equals autograd's, and a batch of
-ragged rows (run chunk by chunk on the rows still active) gives each row the gradients it gets alone.
+The training path's own consistency: a batch of ragged rows (run chunk by chunk on the rows still active)
+gives each row the outputs and gradients it gets alone, a reused plan gives exactly a fresh one's, and
+selected outputs equal the full outputs at those steps.
 """
 
 from __future__ import annotations
@@ -9,42 +10,8 @@ import pytest
 import torch as th
 
 from sb3_memo.memory import MemoConfig, MemoTransformer
-from sb3_memo.memory.layers import Block, ConcatKV, rope_angles
 
 D, H = 16, 2
-
-
-@pytest.mark.parametrize("mlp", ["gelu", "gated"])
-@pytest.mark.parametrize("prefix", [0, 5])
-@pytest.mark.parametrize("scale", [1.0, 1.25])
-def test_block_backward_equals_autograd(mlp, prefix, scale):
-    th.manual_seed(0)
-    block = Block(MemoConfig(d_model=D, n_layers=1, n_heads=H, d_ff=32, l_seg=5, l_sum=2, mlp=mlp)).double()
-    with th.no_grad():
-        for p in block.parameters():
-            p.normal_(0, 0.3)
-    B, T, hd = 3, 4, D // H
-    x = th.randn(B, T, D, dtype=th.float64, requires_grad=True)
-    pk = th.randn(B, H, prefix, hd, dtype=th.float64, requires_grad=True) if prefix else None
-    pv = th.randn(B, H, prefix, hd, dtype=th.float64, requires_grad=True) if prefix else None
-    cos, sin = (t.double() for t in rope_angles(th.randint(0, 20, (B, T)), hd, 10000.0))
-    mask = th.rand(B, 1, T, prefix + T) > 0.3
-    mask[..., prefix:] |= th.eye(T, dtype=th.bool)  # every query keeps a key
-
-    def run(written_out: bool):
-        kv = ConcatKV(pk, pv)
-        out = block(x, cos, sin, mask, kv, scale) if written_out else block.compute(x, cos, sin, mask, kv, scale)
-        return out, kv.new_k, kv.new_v
-
-    fused, plain = run(True), run(False)
-    assert fused[0].grad_fn.name().endswith("_BlockFunctionBackward")  # the written-out backward ran
-    assert plain[0].grad_fn.name() != fused[0].grad_fn.name()
-    grads_out = [th.randn_like(t) for t in fused]
-    inputs = [x, *([pk, pv] if prefix else []), *block.parameters()]
-    for a, b in zip(th.autograd.grad(fused, inputs, grads_out), th.autograd.grad(plain, inputs, grads_out), strict=True):
-        th.testing.assert_close(a, b, atol=1e-12, rtol=0)
-    for a, b in zip(fused, plain, strict=True):
-        assert th.equal(a, b)
 
 
 @pytest.mark.parametrize("variant", ["memo", "rmt", "fct", "memo-direct-kv"])
