@@ -42,9 +42,12 @@ class _MemoryBlock:
 
 @dataclass
 class _PendingSummaries:
-    """Summaries written at the end of a chunk, re-encoded at the start of the next one."""
+    """
+    Which rows wrote summaries at the end of a chunk (re-encoded at the start of the next one).
 
-    summaries: th.Tensor | None  # (B, l_sum, d) final-normed query outputs (None in a plan)
+    Plan metadata only: the summaries themselves are outputs of the run (see ``_execute``).
+    """
+
     valid: th.Tensor  # (B,) rows whose segment closed
     n: th.Tensor  # (B,) index of the closed segment (positions n*l_sum + k)
 
@@ -52,8 +55,7 @@ class _PendingSummaries:
         """The leading ``rows`` rows (those still active in the next chunk); ``None`` stays ``None``."""
         if self is None or rows == len(self.valid):
             return self
-        summaries = None if self.summaries is None else self.summaries[:rows]
-        return _PendingSummaries(summaries, self.valid[:rows], self.n[:rows])
+        return _PendingSummaries(self.valid[:rows], self.n[:rows])
 
 
 @dataclass
@@ -633,21 +635,21 @@ class MemoTransformer(nn.Module):
         chunk.mask = th.cat([*key_parts, obs_keys, query_keys], dim=-1)[:, None]  # (B, 1, Q, K)
 
         if pending is not None:
-            chunk.pending_id = self._plan_append_summaries(memory, pending.valid)
+            chunk.pending_id = self._append_summaries(memory, pending.valid)
         if not closing.any():
             return None
         if cfg.direct_kv:
-            chunk.query_id = self._plan_append_summaries(memory, closing)
+            chunk.query_id = self._append_summaries(memory, closing)
             return None
         chunk.summaries = True
-        return _PendingSummaries(None, closing, n)
+        return _PendingSummaries(closing, n)
 
-    def _plan_append_summaries(self, memory: _TrainingMemory, valid: th.Tensor) -> int:
-        """Plan one summary block in the memory for the rows in ``valid``; return its id."""
+    def _append_summaries(self, memory: _TrainingMemory, valid: th.Tensor, new_k=None, new_v=None) -> int:
+        """Add one summary block to the memory for the rows in ``valid`` (with its KV, once run); return its id."""
         l_sum = self.config.l_sum
         index = memory.total[: len(valid), None] + th.arange(l_sum, device=valid.device)
         memory.add_total(l_sum * valid.long())
-        return memory.append(_MemoryBlock(valid[:, None].expand(-1, l_sum), index))
+        return memory.append(_MemoryBlock(valid[:, None].expand(-1, l_sum), index, k=new_k, v=new_v))
 
     def _plan_full_context_chunk(
         self, chunk: _Chunk, tok_valid: th.Tensor, steps: th.Tensor, tok_episode: th.Tensor | None, memory: _TrainingMemory
@@ -732,7 +734,7 @@ class MemoTransformer(nn.Module):
             return y, None
         memory = plan.memory.with_kv(kv)
         if plan.pending is not None:  # the last summaries are only re-encoded when a state is wanted
-            self._append_summaries(memory, *self._reencode(summaries, plan.pending.n, memory, scales), plan.pending.valid)
+            self._append_summaries(memory, plan.pending.valid, *self._reencode(summaries, plan.pending.n, memory, scales))
         seg_prefix = None if prefix_kv is None else (*prefix_kv, plan.prefix_valid)
         new_state = self._state_from_memory(
             memory, state, seg_prefix, chunk_kv, plan.last_chunk, plan.n, plan.j, plan.trial_step, plan.episode, plan.lengths
@@ -755,14 +757,6 @@ class MemoTransformer(nn.Module):
             return kv, None
         P = plan.prefix_valid.shape[1]
         return kv, ([take(state.k[i][:, :, :P]) for i in range(L)], [take(state.v[i][:, :, :P]) for i in range(L)])
-
-    @staticmethod
-    def _append_summaries(memory: _TrainingMemory, new_k, new_v, valid: th.Tensor) -> None:
-        """Add one summary block, with its keys and values, to the memory for the rows in ``valid``."""
-        l_sum = new_k[0].shape[2]
-        index = memory.total[: len(valid), None] + th.arange(l_sum, device=valid.device)
-        memory.add_total(l_sum * valid.long())
-        memory.append(_MemoryBlock(valid[:, None].expand(-1, l_sum), index, k=new_k, v=new_v))
 
     def _reencode(
         self, summaries: th.Tensor, n: th.Tensor, memory: _TrainingMemory, scales: list[float | None] | None
