@@ -428,6 +428,11 @@ def _train_and_evaluate(spec: RunSpec) -> dict[str, Any]:
         config=spec.config,
     )
     model, _ = manager.setup_experiment()
+    # SB3's own logger as a CSV in the run folder: every train/ diagnostic, one row per update.
+    from stable_baselines3.common.logger import configure
+
+    Path(manager.save_path).mkdir(parents=True, exist_ok=True)
+    model.set_logger(configure(manager.save_path, ["csv"]))
     eval_kwargs = dict(manager.env_kwargs)
     if spec.eval_trial_steps is not None:
         eval_kwargs["trial_steps"] = spec.eval_trial_steps

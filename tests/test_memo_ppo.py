@@ -362,3 +362,30 @@ def test_nan_observation_names_env_and_step():
 def test_short_rows_warn_that_the_summary_writer_gets_no_gradient():
     with pytest.warns(UserWarning, match="summary writer"):
         MemoPPO("MlpPolicy", "CartPole-v1", n_steps=12, batch_size=12, train_prefix="no_grad", policy_kwargs=tiny_kwargs())
+
+
+def test_batch_size_above_the_rollout_warns_and_trains():
+    """RecurrentPPO's default batch_size=128 with n_steps=16: a warning, and every minibatch is the rollout."""
+    with pytest.warns(UserWarning, match="whole rollout"):
+        model = MemoPPO("MlpMemoPolicy", "CartPole-v1", n_steps=16, seed=0, policy_kwargs=tiny_kwargs())
+    model.learn(32)
+    assert all(th.isfinite(p).all() for p in model.policy.parameters())
+
+
+def test_batch_size_one_with_advantage_normalisation_is_an_error():
+    with pytest.raises(ValueError, match="normalize_advantage"):
+        MemoPPO("MlpPolicy", "CartPole-v1", n_steps=16, batch_size=1, policy_kwargs=tiny_kwargs())
+    model = MemoPPO(
+        "MlpPolicy", "CartPole-v1", n_steps=4, batch_size=1, normalize_advantage=False, policy_kwargs=tiny_kwargs()
+    )
+    model.learn(8)
+    assert all(th.isfinite(p).all() for p in model.policy.parameters())
+
+
+def test_a_remainder_of_one_transition_is_not_its_own_minibatch():
+    """n_steps=33, batch_size=32: the packer would leave a minibatch of 1 (NaN advantage std); it is merged."""
+    model = MemoPPO("MlpPolicy", "CartPole-v1", n_steps=33, batch_size=32, n_epochs=2, seed=0, policy_kwargs=tiny_kwargs())
+    model.learn(66)
+    assert all(th.isfinite(p).all() for p in model.policy.parameters())
+    sizes = [len(b.actions) for b in model.rollout_buffer.get(model.batch_size)]
+    assert sum(sizes) == 33 and min(sizes) > 1

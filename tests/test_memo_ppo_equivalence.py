@@ -56,9 +56,10 @@ def make_model(
     batch_size: int = 13,
     memory_extra: dict | None = None,
     policy_extra: dict | None = None,
+    env_p_end: float = 0.04,
     **kwargs,
 ) -> MemoPPO:
-    env = DummyVecEnv([lambda i=i: RaggedEnv(i, dict_obs=dict_obs) for i in range(3)])
+    env = DummyVecEnv([lambda i=i: RaggedEnv(i, p_end=env_p_end, dict_obs=dict_obs) for i in range(3)])
     memory = dict(variant=variant, d_model=16, n_layers=2, n_heads=2, d_ff=32, l_seg=4, l_sum=2, seg_jitter=0.0)
     memory.update(memory_extra or {})
     return MemoPPO(
@@ -93,6 +94,8 @@ def check_rollouts(model: MemoPPO, n_rollouts: int) -> None:
     callback = model._init_callback(None)
     for rollout in range(n_rollouts):
         assert model.collect_rollouts(model.env, callback, model.rollout_buffer, model.n_steps)
+        if model.train_prefix == "window":
+            model._set_windows()
         starts = model.rollout_buffer.episode_starts
         if rollout > 0:
             # Some env's first row continues a trial from an earlier rollout, others start fresh mid-rollout.
@@ -102,23 +105,51 @@ def check_rollouts(model: MemoPPO, n_rollouts: int) -> None:
         model.refresh_memory()
 
 
+ALL_PREFIXES = ["window", "grad", "no_grad", "state"]
+
+
 @pytest.mark.parametrize("variant", ["memo", "rmt", "fct"])
-@pytest.mark.parametrize("prefix", ["grad", "no_grad", "state"])
+@pytest.mark.parametrize("prefix", ALL_PREFIXES)
 def test_rollout_log_probs_and_values_are_recomputed_by_training(variant, prefix):
     check_rollouts(make_model(variant, prefix), 3)
 
 
-@pytest.mark.parametrize("prefix", ["grad", "no_grad", "state"])
+@pytest.mark.parametrize("variant", ["memo", "rmt", "fct"])
+@pytest.mark.parametrize("window", [0, 1, 3])
+def test_window_rows_continue_the_state_at_their_window_start(variant, window):
+    """ "window" rows of trials from earlier rollouts start mid-history from a rebuilt state, and still agree."""
+    model = make_model(variant, "window", prefix_grad_segments=window, env_p_end=0.01)
+    model._setup_learn(total_timesteps=10_000, callback=None)
+    callback = model._init_callback(None)
+    used = 0
+    for _ in range(5):
+        assert model.collect_rollouts(model.env, callback, model.rollout_buffer, model.n_steps)
+        model._set_windows()
+        starts = model.rollout_buffer.window_starts
+        lengths = model.trial_history.lengths
+        l_seg = model.policy.memory_config.l_seg
+        continuing = model.rollout_buffer.episode_starts[0] < 0.5
+        expected = np.where(continuing, np.maximum(lengths // l_seg - window, 0) * l_seg, 0)
+        np.testing.assert_array_equal(starts, expected)
+        used += int((starts > 0).sum())
+        assert recompute_matches_rollout(model) == model.n_steps * model.n_envs
+        model._advance_history()
+        model.refresh_memory()
+    assert used > 0  # some rows really started from a window state
+
+
+@pytest.mark.parametrize("prefix", ALL_PREFIXES)
 def test_rows_split_inside_a_rollout(prefix):
     """batch_size < n_steps: rows are cut every 5 steps; "state" rows start from states stored mid-rollout."""
-    with pytest.warns(UserWarning, match="summary writer") if prefix != "grad" else contextlib.nullcontext():
+    constant = prefix in ("no_grad", "state")
+    with pytest.warns(UserWarning, match="summary writer") if constant else contextlib.nullcontext():
         model = make_model("memo", prefix, batch_size=5)
     check_rollouts(model, 2)
     if prefix == "state":
         assert sorted(model.rollout_buffer.chunk_states) == [0, 5, 10]
 
 
-@pytest.mark.parametrize("prefix", ["grad", "no_grad", "state"])
+@pytest.mark.parametrize("prefix", ALL_PREFIXES)
 def test_no_inter_episode_attention_reads_inner_episode_starts_from_observations(prefix):
     model = make_model(
         "fct",

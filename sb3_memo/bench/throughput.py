@@ -34,7 +34,38 @@ from torch import nn
 
 from sb3_memo.memo_ppo import MemoPPO
 
-PREFIX_MODES = ("grad", "no_grad", "state")
+PREFIX_MODES = ("window", "grad", "no_grad", "state")
+
+
+def parse_recipe(spec: str) -> dict[str, Any]:
+    """
+    A ``--prefix`` value as MemoPPO arguments.
+
+    ``mode`` or ``mode:k`` (``window:4``, ``grad:2``: ``prefix_grad_segments=k``), optionally followed by
+    ``,old_policy=behaviour`` and ``,seg_jitter=0.2`` (the memory config's segment randomisation), e.g.
+    ``state,old_policy=behaviour,seg_jitter=0.2`` for the recipe that was the default before.
+
+    :param spec: The recipe.
+    :return: ``train_prefix``, and where given ``prefix_grad_segments``, ``old_policy`` and ``seg_jitter``.
+    """
+    head, *options = spec.split(",")
+    mode, _, k = head.partition(":")
+    bad = mode not in PREFIX_MODES or (k and (not k.isdigit() or mode not in ("window", "grad")))
+    recipe: dict[str, Any] = dict(train_prefix=mode, **({"prefix_grad_segments": int(k)} if k and not bad else {}))
+    for option in options:
+        key, _, value = option.partition("=")
+        if key == "old_policy" and value in ("update", "behaviour"):
+            recipe["old_policy"] = value
+        elif key == "seg_jitter" and value.replace(".", "", 1).isdigit():
+            recipe["seg_jitter"] = float(value)
+        else:
+            bad = True
+    if bad:
+        raise argparse.ArgumentTypeError(
+            f"bad recipe {spec!r}: use one of {PREFIX_MODES}, or window:K / grad:K with K segments, then optionally "
+            "',old_policy=update|behaviour' and ',seg_jitter=X'"
+        )
+    return recipe
 
 
 class PhaseTimer(BaseCallback):
@@ -159,12 +190,21 @@ def time_learn_interleaved(models: list[BaseAlgorithm], timesteps: int) -> list[
     return results
 
 
+def _memo(work: Workload, recipe: dict[str, Any], seed: int) -> MemoPPO:
+    policy_kwargs = dict(work.memo_kwargs)
+    if "seg_jitter" in recipe:
+        policy_kwargs["memory_kwargs"] = {**policy_kwargs["memory_kwargs"], "seg_jitter": recipe.pop("seg_jitter")}
+    return MemoPPO("MlpPolicy", work.make_env(seed), seed=seed, policy_kwargs=policy_kwargs, **recipe, **work.ppo)
+
+
+def _recipe_arg(spec: str) -> str:
+    parse_recipe(spec)
+    return spec
+
+
 def bench_workload(work: Workload, timesteps: int, prefixes: list[str], seed: int, console: Console) -> list[dict[str, Any]]:
     lstm = RecurrentPPO("MlpLstmPolicy", work.make_env(seed), seed=seed, policy_kwargs=work.lstm_kwargs, **work.ppo)
-    memos = [
-        MemoPPO("MlpPolicy", work.make_env(seed), seed=seed, policy_kwargs=work.memo_kwargs, train_prefix=prefix, **work.ppo)
-        for prefix in prefixes
-    ]
+    memos = [_memo(work, parse_recipe(p), seed) for p in prefixes]
     timings = time_learn_interleaved([lstm, *memos], timesteps)
     rows = [dict(workload=work.name, algo="RecurrentPPO", prefix="-", params=n_params(lstm), **timings[0])]
     for prefix, memo, timing in zip(prefixes, memos, timings[1:], strict=True):
@@ -177,7 +217,7 @@ def bench_workload(work: Workload, timesteps: int, prefixes: list[str], seed: in
 
 def _line(row: dict[str, Any]) -> str:
     return (
-        f"  {row['workload']:<10} {row['algo']:<12} {row['prefix']:<7} {row['steps_per_s']:8.0f} steps/s "
+        f"  {row['workload']:<10} {row['algo']:<12} {row['prefix']:<9} {row['steps_per_s']:8.0f} steps/s "
         f"(collect {row['collect_s']:.1f}s, train {row['train_s']:.1f}s, refresh {row['refresh_s']:.1f}s)"
     )
 
@@ -223,7 +263,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--workloads", nargs="+", default=list(workloads()), choices=list(workloads()))
     parser.add_argument("--timesteps", type=int, default=16_384, help="env steps per run")
     parser.add_argument(
-        "--prefix", nargs="+", default=list(PREFIX_MODES), choices=PREFIX_MODES, help="MemoPPO train_prefix modes"
+        "--prefix",
+        nargs="+",
+        type=_recipe_arg,
+        default=list(PREFIX_MODES),
+        help="MemoPPO training recipes: train_prefix modes, or window:K / grad:K with prefix_grad_segments=K "
+        "(default: every mode; the first listed is the one the target is judged on)",
     )
     parser.add_argument("--threads", type=int, default=1, help="torch threads (1 is fastest for these small models here)")
     parser.add_argument("--seed", type=int, default=0)
@@ -247,12 +292,9 @@ def main(args: argparse.Namespace) -> int:
         rows += bench_workload(workloads()[name], args.timesteps, args.prefix, args.seed, console)
     console.print(results_table(rows))
     for name in args.workloads:
-        best = max((r for r in rows if r["workload"] == name and "ratio" in r), key=lambda r: r["ratio"])
-        verdict = "PASS" if best["ratio"] >= 2.0 else "MISS"
-        console.print(
-            f"{name}: best MemoPPO / RecurrentPPO = {best['ratio']:.2f}x "
-            f"(train_prefix={best['prefix']}; target >= 2x: {verdict})"
-        )
+        first = next(r for r in rows if r["workload"] == name and "ratio" in r)
+        verdict = "PASS" if first["ratio"] >= 2.0 else "MISS"
+        console.print(f"{name}: MemoPPO ({first['prefix']}) / RecurrentPPO = {first['ratio']:.2f}x (target >= 2x: {verdict})")
     args.json.parent.mkdir(parents=True, exist_ok=True)
     payload = dict(
         command=getattr(args, "command_line", ""), threads=args.threads, wall_s=time.perf_counter() - start, rows=rows

@@ -22,7 +22,7 @@ from sb3_memo.common.type_aliases import MemoRolloutBufferSamples, MemoRows, Mem
 
 ObsArray = np.ndarray | dict[str, np.ndarray]
 
-PREFIX_MODES = ("grad", "no_grad", "state")
+PREFIX_MODES = ("window", "grad", "no_grad", "state")
 
 
 class TrialHistory:
@@ -155,8 +155,10 @@ class MemoRolloutBuffer(RolloutBuffer):
 
     Each env's rollout is cut at trial starts and into chunks of at most ``chunk_len`` steps. A
     chunk's row is its trial prefix (from the trial history and this rollout) followed by its loss
-    steps, or, with ``prefix="state"``, just its loss steps after the acting state stored at the
-    chunk start. Chunks are packed into minibatches of about ``batch_size`` loss transitions.
+    steps. With ``prefix="window"`` the prefix from earlier rollouts starts at the env's window start
+    (a segment boundary, see :meth:`set_windows`) and the row continues the stored state there; with
+    ``prefix="state"`` a row is just its loss steps after the acting state stored at the chunk start.
+    Chunks are packed into minibatches of about ``batch_size`` loss transitions.
 
     :param buffer_size: Steps per env per rollout (``n_steps``).
     :param observation_space: Observation space.
@@ -167,8 +169,9 @@ class MemoRolloutBuffer(RolloutBuffer):
     :param n_envs: Number of envs.
     :param history: The trial history (prefixes of trials that began in earlier rollouts).
     :param chunk_len: Longest run of loss steps in one row.
-    :param prefix: ``"grad"``/``"no_grad"``: rows start at their trial's first step; ``"state"``:
-        rows start from the stored acting state (see ``MemoPPO``).
+    :param prefix: ``"grad"``/``"no_grad"``: rows start at their trial's first step; ``"window"``: rows
+        start at their trial's first step or at the env's window start; ``"state"``: rows start from the
+        stored acting state (see ``MemoPPO``).
     :param prefix_grad_segments: With ``"grad"``, keep gradients only through the last ``k`` prefix segments.
     """
 
@@ -199,11 +202,27 @@ class MemoRolloutBuffer(RolloutBuffer):
         self.prefix_grad_segments = 0 if prefix == "no_grad" else prefix_grad_segments
         self.chunk_states: dict[int, MemoStates] = {}
         self.fresh_states = None  # callable n -> MemoStates, set by the algorithm
+        self.window_starts = np.zeros(n_envs, dtype=np.int64)
+        self.window_states: MemoStates | None = None
+
+    def set_windows(self, starts: np.ndarray, states: MemoStates | None) -> None:
+        """
+        Where ``prefix="window"`` rows of trials begun in earlier rollouts start, and the states there.
+
+        :param starts: ``(n_envs,)`` step of the trial history (0: the trial's first step, no state needed).
+        :param states: The acting state after ``starts[e]`` history steps of env ``e`` (rows of envs with
+            ``starts[e] == 0`` are unused), or ``None`` when every start is 0.
+        """
+        if np.any(starts > 0) and states is None:
+            raise ValueError("set_windows needs the states at the window starts.")
+        self.window_starts, self.window_states = np.asarray(starts, dtype=np.int64), states
+        self._samples = {}
 
     def reset(self) -> None:
         super().reset()
         self.chunk_states = {}
         self._samples: dict[tuple[int, ...], MemoRolloutBufferSamples] = {}
+        self.window_starts, self.window_states = np.zeros(self.n_envs, dtype=np.int64), None
 
     # ------------------------------------------------------------------ layout
     def chunks(self) -> list[TrainingChunk]:
@@ -232,6 +251,14 @@ class MemoRolloutBuffer(RolloutBuffer):
             k = int(np.argmin(loads))
             bins[k].append(int(i))
             loads[k] += chunks[i].end - chunks[i].start
+        # A one-transition minibatch has no advantage std (PPO's normalisation gives NaN): merge it into another.
+        for k in np.flatnonzero(loads == 1):
+            others = [j for j in range(n_batches) if j != k and loads[j] > 0]
+            if others:
+                j = min(others, key=lambda j: loads[j])
+                bins[j] += bins[k]
+                loads[j] += 1
+                bins[k], loads[k] = [], 0
         return [tuple(sorted(bins[k])) for k in np.random.permutation(n_batches) if bins[k]]
 
     def _row_observations(self, chunk: TrainingChunk) -> tuple[ObsArray, int]:
@@ -243,9 +270,10 @@ class MemoRolloutBuffer(RolloutBuffer):
         begin = chunk.trial_start if chunk.trial_start is not None else 0
         part = _take(obs, slice(begin, chunk.end), e)
         if chunk.trial_start is None and self.history.lengths[e] > 0:
-            history = self.history.get(e)
+            skip = int(self.window_starts[e]) if self.prefix == "window" else 0
+            history = _take(self.history.get(e), slice(skip, None))
             part = _concat(history, part)
-            return part, int(self.history.lengths[e]) + chunk.start - begin
+            return part, int(self.history.lengths[e]) - skip + chunk.start - begin
         return part, chunk.start - begin
 
     def _observations(self) -> ObsArray:
@@ -266,11 +294,40 @@ class MemoRolloutBuffer(RolloutBuffer):
             self._samples[group] = samples
             yield samples
 
+    def all_rows(
+        self, batch_size: int | None = None
+    ) -> Generator[tuple[MemoRolloutBufferSamples, np.ndarray, np.ndarray], None, None]:
+        """
+        Every loss step once, as minibatches (not cached), with each step's ``(t_idx, e_idx)`` in the buffer.
+
+        :param batch_size: Loss transitions per minibatch (default: the whole rollout).
+        """
+        assert self.full, "The rollout buffer must be full before sampling."
+        batch_size = batch_size or self.buffer_size * self.n_envs
+        chunks = self.chunks()
+        for group in self._pack(chunks, batch_size):
+            members = [chunks[i] for i in group]
+            yield self._get_samples(members), *_loss_indices(members)
+
+    def set_old_policy(self, t_idx: np.ndarray, e_idx: np.ndarray, log_probs: np.ndarray, values: np.ndarray) -> None:
+        """
+        Overwrite the "old" log-probabilities and values that PPO's ratio and value clipping read.
+
+        Returns and advantages are left as computed from the acting values. Call before the first :meth:`get`.
+
+        :param t_idx: Rollout steps.
+        :param e_idx: Their envs.
+        :param log_probs: The new old log-probabilities.
+        :param values: The new old values.
+        """
+        self.log_probs[t_idx, e_idx] = log_probs
+        self.values[t_idx, e_idx] = values
+        self._samples = {}
+
     def _get_samples(self, group: list[TrainingChunk]) -> MemoRolloutBufferSamples:  # type: ignore[override]
         rows, loss_start = zip(*(self._row_observations(c) for c in group), strict=True)
         lengths = np.array([_length(r) for r in rows])
-        t_idx = np.concatenate([np.arange(c.start, c.end) for c in group])
-        e_idx = np.concatenate([np.full(c.end - c.start, c.env) for c in group])
+        t_idx, e_idx = _loss_indices(group)
         init_state = None
         if self.prefix == "state":
             init_state = self.fresh_states(len(group))
@@ -280,6 +337,11 @@ class MemoRolloutBuffer(RolloutBuffer):
                     by_start.setdefault(c.start, []).append(r)
             for start, rows_ in by_start.items():
                 init_state.assign(rows_, self.chunk_states[start].select([group[r].env for r in rows_]))
+        elif self.prefix == "window":
+            windowed = [r for r, c in enumerate(group) if c.trial_start is None and self.window_starts[c.env] > 0]
+            if windowed:
+                init_state = self.fresh_states(len(group))
+                init_state.assign(windowed, self.window_states.select([group[r].env for r in windowed]))
         memo_rows = MemoRows(
             observations=self._to_torch_obs(pad_rows(rows, int(lengths.max()))),
             lengths=self.to_torch(lengths).long(),
@@ -343,6 +405,7 @@ class DictMemoRolloutBuffer(DictRolloutBuffer, MemoRolloutBuffer):
         DictRolloutBuffer.reset(self)
         self.chunk_states = {}
         self._samples = {}
+        self.window_starts, self.window_states = np.zeros(self.n_envs, dtype=np.int64), None
 
     def get(self, batch_size: int | None = None) -> Generator[MemoRolloutBufferSamples, None, None]:
         return MemoRolloutBuffer.get(self, batch_size)
@@ -354,11 +417,19 @@ class DictMemoRolloutBuffer(DictRolloutBuffer, MemoRolloutBuffer):
         return {key: self.to_torch(value) for key, value in obs.items()}
 
 
+def _loss_indices(group: list[TrainingChunk]) -> tuple[np.ndarray, np.ndarray]:
+    """The ``(t_idx, e_idx)`` of a minibatch's loss steps, row by row, in time order."""
+    t_idx = np.concatenate([np.arange(c.start, c.end) for c in group])
+    e_idx = np.concatenate([np.full(c.end - c.start, c.env) for c in group])
+    return t_idx, e_idx
+
+
 # ---------------------------------------------------------------------- helpers over array-or-dict observations
-def _take(obs: ObsArray, steps: slice, env: int) -> ObsArray:
+def _take(obs: ObsArray, steps: slice, env: int | None = None) -> ObsArray:
+    index = steps if env is None else (steps, env)
     if isinstance(obs, dict):
-        return {key: value[steps, env] for key, value in obs.items()}
-    return obs[steps, env]
+        return {key: value[index] for key, value in obs.items()}
+    return obs[index]
 
 
 def _concat(a: ObsArray, b: ObsArray) -> ObsArray:

@@ -120,6 +120,8 @@ class MemoActorCriticPolicy(ActorCriticPolicy):
                 "also pass shared_memory=False."
             )
         self.shared_memory = shared_memory
+        # Segment lengths fixed for one PPO update, one per memory core (see fix_segment_lengths).
+        self.update_segment_lengths: list[int] | None = None
         if optimizer_class is th.optim.Adam and optimizer_kwargs is None:
             # SB3's PPO default (eps=1e-5), with the fused kernel: one kernel per step instead of one per tensor.
             optimizer_kwargs = dict(eps=1e-5, fused=True)
@@ -330,13 +332,41 @@ class MemoActorCriticPolicy(ActorCriticPolicy):
             flat = obs.reshape(R * T, *obs.shape[2:])
         return memory_in(self._features(flat, extractor)).reshape(R, T, -1)
 
+    def fix_segment_lengths(self) -> list[int]:
+        """
+        Draw one training segment length per memory core and use it for every training forward until
+        :meth:`release_segment_lengths`: MemoPPO fixes them for one update, so that the update's "old"
+        log-probabilities can be computed under the segmentation the update itself uses.
+
+        :return: The lengths drawn (actor or shared core first).
+        """
+        self.update_segment_lengths = None
+        modes = [core.training for core, _, _ in self._memory_paths()]
+        for core, _, _ in self._memory_paths():
+            core.train(True)
+        lengths = [core.draw_segment_length() for core, _, _ in self._memory_paths()]
+        for (core, _, _), mode in zip(self._memory_paths(), modes, strict=True):
+            core.train(mode)
+        self.update_segment_lengths = lengths
+        return lengths
+
+    def release_segment_lengths(self) -> None:
+        """Go back to one random segment length per training forward (see :meth:`fix_segment_lengths`)."""
+        self.update_segment_lengths = None
+
     @staticmethod
     def _trunk_rows(
-        core: MemoTransformer, x: th.Tensor, rows: MemoRows, init_state, inner: th.Tensor | None, plans: dict
+        core: MemoTransformer,
+        x: th.Tensor,
+        rows: MemoRows,
+        init_state,
+        inner: th.Tensor | None,
+        plans: dict,
+        segment_length: int | None = None,
     ) -> th.Tensor:
         """Re-run rows of tokens through ``core``; return the outputs at the loss steps, ``(N, d_model)``."""
         R, T, _ = x.shape
-        s = core.draw_segment_length()
+        s = segment_length if segment_length is not None else core.draw_segment_length()
         k = rows.prefix_grad_segments
         grad_start = th.zeros_like(rows.lengths)
         if init_state is None and k is not None:
@@ -393,28 +423,36 @@ class MemoActorCriticPolicy(ActorCriticPolicy):
             init = None if rows.init_state is None else rows.init_state[i]
             x = self._row_tokens(rows.observations, memory_in, extractor)
             plans = rows.plans.setdefault(i, {})
-            trunks.append(self._trunk_rows(core, x, rows, init, self._inner_starts(rows.observations), plans))
+            s = None if self.update_segment_lengths is None else self.update_segment_lengths[i]
+            trunks.append(self._trunk_rows(core, x, rows, init, self._inner_starts(rows.observations), plans, s))
         latent_pi, latent_vf = self.mlp_extractor.forward_actor(trunks[0]), self.mlp_extractor.forward_critic(trunks[-1])
         distribution = self._get_action_dist_from_latent(latent_pi)
         return self.value_net(latent_vf), distribution.log_prob(actions), distribution.entropy()
 
     @th.no_grad()
-    def states_from_rows(self, obs: PyTorchObs, lengths: th.Tensor) -> MemoStates:
+    def states_from_rows(self, obs: PyTorchObs, lengths: th.Tensor, init_state: MemoStates | None = None) -> MemoStates:
         """
         Acting states rebuilt from whole trials (the refresh): fixed ``l_seg``, as when acting.
 
-        :param obs: ``(R, T, *obs)`` observations of each row's trial from its first step.
+        :param obs: ``(R, T, *obs)`` observations of each row's trial from its first step (or after ``init_state``).
         :param lengths: ``(R,)`` valid steps per row.
+        :param init_state: States the rows continue from (built by acting or by this method), or ``None``.
         :return: The states after each row's last step.
         """
         self.set_training_mode(False)
         states = []
-        for core, memory_in, extractor in self._memory_paths():
+        for i, (core, memory_in, extractor) in enumerate(self._memory_paths()):
             x = self._row_tokens(obs, memory_in, extractor)
             inner = self._inner_starts(obs)
+            init = None if init_state is None else init_state[i]
             states.append(
                 core.forward_trials(
-                    x, lengths, inner_episode_starts=inner, segment_length=core.config.l_seg, return_state=True
+                    x,
+                    lengths,
+                    state=init,
+                    inner_episode_starts=inner,
+                    segment_length=core.config.l_seg,
+                    return_state=True,
                 )[1]
             )
         return MemoStates(states[0], states[1] if len(states) > 1 else None)

@@ -36,6 +36,8 @@ from sb3_memo.memo_ppo.policies import CnnMemoPolicy, MemoPolicy, MlpMemoPolicy,
 
 SelfMemoPPO = TypeVar("SelfMemoPPO", bound="MemoPPO")
 
+OLD_POLICY_MODES = ("update", "behaviour")
+DEFAULT_WINDOW_SEGMENTS = 2
 SUPPORTED_OBSERVATION_SPACES = (spaces.Box, spaces.Discrete, spaces.MultiDiscrete, spaces.MultiBinary, spaces.Dict)
 SUPPORTED_ACTION_SPACES = (spaces.Box, spaces.Discrete, spaces.MultiDiscrete, spaces.MultiBinary)
 
@@ -79,8 +81,19 @@ class MemoPPO(RecurrentPPO):
         paper's recipe and costs more as trials grow.
     :param prefix_grad_segments: With ``train_prefix="grad"``, keep gradients only through the last ``k``
         segments before the loss steps (the rest of the prefix runs under ``no_grad``); ``None``: all.
+        With ``train_prefix="window"``, the number of segments before the rollout start that keep gradients
+        (``None``: :data:`DEFAULT_WINDOW_SEGMENTS`).
     :param max_history: Most steps of trial history kept per env (``None``: unbounded); truncation is
         logged under ``memory/history_truncated_steps``.
+    :param old_policy: Where PPO's "old" log-probabilities and values come from. ``"update"``: each update
+        draws one training segment length per memory core (segment-length randomisation, ``seg_jitter``),
+        keeps it for all its epochs, and first recomputes the old log-probabilities and values under that
+        segmentation with the pre-update weights (one extra forward pass without gradients, skipped when
+        ``seg_jitter=0``: the acting log-probabilities are then already the update's), so the PPO ratio
+        starts at exactly 1. ``"behaviour"``: the acting log-probabilities (fixed ``l_seg``), with a
+        new segment length drawn for every minibatch; the ratio then starts away from 1 wherever the
+        training segmentation changes the output. Both log ``train/old_log_prob_gap`` (mean absolute
+        difference between the acting and the recomputed log-probabilities, ``"update"`` only).
     :param refresh: Re-encode ongoing trials from their history after each update (turn off only to
         measure its value: acting then uses a cache computed with older weights).
     :param _init_setup_model: Whether or not to build the network at the creation of the instance.
@@ -126,17 +139,25 @@ class MemoPPO(RecurrentPPO):
         prefix_grad_segments: int | None = None,
         max_history: int | None = None,
         refresh: bool = True,
+        old_policy: str = "update",
         _init_setup_model: bool = True,
     ) -> None:
+        if old_policy not in OLD_POLICY_MODES:
+            raise ValueError(f"Unknown old_policy {old_policy!r}: use one of {OLD_POLICY_MODES}.")
+        self.old_policy = old_policy
         if train_prefix not in PREFIX_MODES:
             raise ValueError(f"Unknown train_prefix {train_prefix!r}: use one of {PREFIX_MODES}.")
-        if prefix_grad_segments is not None and (prefix_grad_segments < 0 or train_prefix != "grad"):
-            raise ValueError("prefix_grad_segments needs train_prefix='grad' and a value >= 0 (or None for all segments).")
+        if prefix_grad_segments is not None and (prefix_grad_segments < 0 or train_prefix not in ("grad", "window")):
+            raise ValueError(
+                "prefix_grad_segments needs train_prefix='grad' or 'window' and a value >= 0 (or None for the default)."
+            )
         if n_steps < 1:
             raise ValueError(f"n_steps must be >= 1, got {n_steps}.")
         self.train_prefix, self.prefix_grad_segments = train_prefix, prefix_grad_segments
         self.max_history, self.refresh = max_history, refresh
         self.refresh_seconds = 0.0  # total spent refreshing (for benchmarks)
+        # (window starts, states there) built by the refresh for the next update's "window" rows
+        self._window_stash: tuple[np.ndarray, MemoStates | None] | None = None
         super().__init__(
             policy,
             env,
@@ -207,10 +228,19 @@ class MemoPPO(RecurrentPPO):
         total = self.n_steps * self.n_envs
         if self.batch_size is None:
             self.batch_size = total
-        if self.batch_size < 1 or self.batch_size > total:
+        if self.batch_size < 1:
+            raise ValueError(f"batch_size must be >= 1, got {self.batch_size}.")
+        if self.normalize_advantage and self.batch_size == 1 and total > 1:
             raise ValueError(
-                f"batch_size={self.batch_size} cannot be met: a rollout has n_steps * n_envs = {total} transitions; "
-                f"use 1 <= batch_size <= {total}."
+                "batch_size=1 with normalize_advantage=True normalises the advantage of one transition (its std is "
+                "NaN): use batch_size >= 2, or normalize_advantage=False."
+            )
+        if self.batch_size > total:
+            # As PPO and RecurrentPPO: a minibatch larger than the rollout is the whole rollout.
+            warnings.warn(
+                f"batch_size={self.batch_size} is larger than a rollout (n_steps * n_envs = {total} transitions): "
+                f"every minibatch is the whole rollout. Pass batch_size <= {total} to silence this.",
+                stacklevel=3,
             )
         self.policy = self.policy_class(
             self.observation_space, self.action_space, self.lr_schedule, use_sde=self.use_sde, **self.policy_kwargs
@@ -235,7 +265,7 @@ class MemoPPO(RecurrentPPO):
             history=self.trial_history,
             chunk_len=chunk_len,
             prefix=self.train_prefix,
-            prefix_grad_segments=self.prefix_grad_segments,
+            prefix_grad_segments=None if self.train_prefix == "window" else self.prefix_grad_segments,
         )
         self.rollout_buffer.fresh_states = self.policy.initial_state
         self._last_lstm_states = self.policy.initial_state(self.n_envs)
@@ -355,10 +385,63 @@ class MemoPPO(RecurrentPPO):
     # ------------------------------------------------------------------ 2. update, 3. history and refresh
     def train(self) -> None:
         """RecurrentPPO's PPO update (its loss, unchanged) over trial rows, then the history update and refresh."""
-        super().train()
+        if self.train_prefix == "window":
+            self._set_windows()
+        if self.old_policy == "update":
+            self.policy.fix_segment_lengths()
+            if self.policy.memory_config.randomises_segments:
+                self._recompute_old_policy()  # otherwise the acting log-probs are already the update's
+        try:
+            super().train()
+        finally:
+            self.policy.release_segment_lengths()
         self._advance_history()
         if self.refresh:
             self.refresh_memory()
+
+    @property
+    def window_segments(self) -> int:
+        """With ``train_prefix="window"``: segments before the rollout start that keep gradients."""
+        return DEFAULT_WINDOW_SEGMENTS if self.prefix_grad_segments is None else self.prefix_grad_segments
+
+    def _window_starts(self, continuing: np.ndarray) -> np.ndarray:
+        """``(n_envs,)`` window starts: the ``window_segments``-th segment boundary before each history's end."""
+        l_seg = self.policy.memory_config.l_seg
+        lengths = np.asarray(self.trial_history.lengths)
+        return np.where(continuing, np.maximum(lengths // l_seg - self.window_segments, 0) * l_seg, 0)
+
+    def _set_windows(self) -> None:
+        """Give the buffer each env's window start and the acting state there (from the refresh, or rebuilt now)."""
+        starts = self._window_starts(self.rollout_buffer.episode_starts[0] < 0.5)
+        stash, self._window_stash = self._window_stash, None
+        if stash is not None and np.array_equal(stash[0], starts):
+            self.rollout_buffer.set_windows(*stash)
+            return
+        envs = np.flatnonzero(starts > 0).tolist()
+        states = None
+        if envs:
+            states = self.policy.initial_state(self.n_envs)
+            states.assign(envs, self.rebuild_state(envs, starts[envs]))
+        self.rollout_buffer.set_windows(starts, states)
+
+    def _recompute_old_policy(self) -> None:
+        """PPO's old log-probabilities and values under this update's segmentation, with the pre-update weights."""
+        buffer = self.rollout_buffer
+        self.policy.set_training_mode(False)  # no dropout: the old policy is the deterministic network
+        gaps, clipped = [], []
+        clip_range = self.clip_range(self._current_progress_remaining)
+        with th.no_grad():
+            for samples, t_idx, e_idx in buffer.all_rows(self.batch_size):
+                actions = samples.actions
+                if isinstance(self.action_space, spaces.Discrete):
+                    actions = actions.long().flatten()
+                values, log_prob, _ = self.policy.evaluate_actions(samples.observations, actions, samples.lstm_states)
+                gap = log_prob - samples.old_log_prob
+                gaps.append(gap.abs().cpu().numpy())
+                clipped.append((th.abs(th.exp(gap) - 1) > clip_range).cpu().numpy())
+                buffer.set_old_policy(t_idx, e_idx, log_prob.cpu().numpy(), values.flatten().cpu().numpy())
+        self.logger.record("train/old_log_prob_gap", float(np.concatenate(gaps).mean()))
+        self.logger.record("train/old_ratio_clipped", float(np.concatenate(clipped).mean()))
 
     def _advance_history(self) -> None:
         buffer = self.rollout_buffer
@@ -377,23 +460,52 @@ class MemoPPO(RecurrentPPO):
         """
         start = time.perf_counter()
         ongoing = [e for e in range(self.n_envs) if self.trial_history.lengths[e] > 0 and not self._last_episode_starts[e]]
-        if ongoing:
+        if ongoing and self.train_prefix == "window":
+            # The next update's rows start at the window starts: build the states there on the way.
+            starts = self._window_starts(~np.asarray(self._last_episode_starts, dtype=bool))
+            windowed = [e for e in ongoing if starts[e] > 0]
+            window_states = self.policy.initial_state(self.n_envs)
+            if windowed:
+                window_states.assign(windowed, self.rebuild_state(windowed, starts[windowed]))
+            lengths = self.trial_history.lengths
+            rest = [e for e in ongoing if starts[e] < lengths[e]]
+            at_start = [e for e in ongoing if 0 < starts[e] == lengths[e]]  # the history ends at its window start
+            if rest:
+                self._last_lstm_states.assign(rest, self.rebuild_state(rest, start_states=window_states, starts=starts))
+            if at_start:
+                self._last_lstm_states.assign(at_start, window_states.select(at_start))
+            self._window_stash = (starts, window_states if windowed else None)
+        elif ongoing:
             self._last_lstm_states.assign(ongoing, self.rebuild_state(ongoing))
         elapsed = time.perf_counter() - start
         self.refresh_seconds += elapsed
         self.logger.record("memory/refresh_s", elapsed)
 
-    def rebuild_state(self, envs: list[int]) -> MemoStates:
+    def rebuild_state(
+        self,
+        envs: list[int],
+        steps: np.ndarray | None = None,
+        start_states: MemoStates | None = None,
+        starts: np.ndarray | None = None,
+    ) -> MemoStates:
         """
-        The acting state of the given envs, rebuilt from scratch from their trial history.
+        The acting state of the given envs, rebuilt from their trial history.
 
         :param envs: Env indices.
-        :return: Their state (one row per env, in order).
+        :param steps: ``(len(envs),)`` history steps to rebuild up to, each at least 1 (default: all of them).
+        :param start_states: Continue from these states (one row per env of the VecEnv, not per ``envs``),
+            which hold the first ``starts[e]`` history steps of env ``e``; ``None``: from the trial's first step.
+        :param starts: ``(n_envs,)`` history steps already in ``start_states`` (segment boundaries).
+        :return: Their state (one row per env, in order) after those steps.
         """
-        trials = tuple(self.trial_history.get(e) for e in envs)
         lengths = np.array([int(self.trial_history.lengths[e]) for e in envs])
-        obs = obs_as_tensor(pad_rows(trials, int(lengths.max())), self.device)
-        return self.policy.states_from_rows(obs, th.as_tensor(lengths, device=self.device))
+        if steps is not None:
+            lengths = np.minimum(lengths, np.asarray(steps))
+        begin = np.zeros(len(envs), dtype=np.int64) if starts is None else np.asarray(starts)[envs]
+        trials = tuple(_steps(self.trial_history.get(e), int(b), int(n)) for e, b, n in zip(envs, begin, lengths, strict=True))
+        obs = obs_as_tensor(pad_rows(trials, int((lengths - begin).max())), self.device)
+        init = None if start_states is None else start_states.select(envs)
+        return self.policy.states_from_rows(obs, th.as_tensor(lengths - begin, device=self.device), init)
 
     # ------------------------------------------------------------------ SB3 plumbing
     def learn(
@@ -415,4 +527,9 @@ class MemoPPO(RecurrentPPO):
         )
 
     def _excluded_save_params(self) -> list[str]:
-        return [*super()._excluded_save_params(), "trial_history"]
+        return [*super()._excluded_save_params(), "trial_history", "_window_stash"]
+
+
+def _steps(obs: np.ndarray | dict[str, np.ndarray], begin: int, end: int) -> np.ndarray | dict[str, np.ndarray]:
+    """Steps ``[begin, end)`` of an array-or-dict trial."""
+    return {key: value[begin:end] for key, value in obs.items()} if isinstance(obs, dict) else obs[begin:end]

@@ -92,6 +92,15 @@ class MemoConfig:
         return self.variant != "fct"
 
     @property
+    def randomises_segments(self) -> bool:
+        """
+        Whether training forwards draw segment lengths other than ``l_seg``.
+
+        See :meth:`sb3_memo.memory.MemoTransformer.draw_segment_length`.
+        """
+        return self.seg_jitter > 0 and self.uses_summaries
+
+    @property
     def memory_budget(self) -> int | None:
         """How many memory tokens acting keeps (``None``: all)."""
         if self.stream_window is None:

@@ -1,0 +1,181 @@
+"""
+MemoPPO's training recipe: how far a loss reaches back into the trial, and the update's segmentation.
+
+- ``train_prefix`` decides which earlier steps a loss gets gradients from: a loss must reach the summary
+  written from a clue more than one row (one rollout) earlier with ``"window"`` and ``"grad"``, and
+  cannot with ``"state"`` or ``"no_grad"``.
+- ``old_policy="update"`` fixes one segment length per update and recomputes PPO's old log-probs under
+  it, so the update's ratio starts at exactly 1 even with segment-length randomisation.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch as th
+from gymnasium import spaces
+from stable_baselines3.common.vec_env import DummyVecEnv
+from test_memo_ppo_equivalence import TOL, RaggedEnv
+
+from sb3_memo import MemoPPO
+
+N_STEPS = 13
+
+
+def make_model(prefix: str, seg_jitter: float = 0.0, **kwargs) -> MemoPPO:
+    env = DummyVecEnv([lambda i=i: RaggedEnv(i, p_end=0.0) for i in range(2)])  # trials never end
+    memory = dict(d_model=16, n_layers=2, n_heads=2, d_ff=32, l_seg=4, l_sum=2, seg_jitter=seg_jitter)
+    return MemoPPO(
+        "MlpPolicy",
+        env,
+        n_steps=N_STEPS,
+        batch_size=N_STEPS * 2,
+        train_prefix=prefix,
+        seed=0,
+        policy_kwargs=dict(memory_kwargs=memory, net_arch=[16], ortho_init=False),  # a policy far from uniform
+        **kwargs,
+    )
+
+
+def collect(model: MemoPPO, n_rollouts: int) -> None:
+    """Collect rollouts as ``learn`` does, without updates; the buffer holds the last one."""
+    model._setup_learn(total_timesteps=10_000, callback=None)
+    callback = model._init_callback(None)
+    for rollout in range(n_rollouts):
+        assert model.collect_rollouts(model.env, callback, model.rollout_buffer, model.n_steps)
+        if rollout < n_rollouts - 1:
+            model._advance_history()
+            model.refresh_memory()
+    if model.train_prefix == "window":
+        model._set_windows()
+
+
+def discrete(model: MemoPPO, actions: th.Tensor) -> th.Tensor:
+    return actions.long().flatten() if isinstance(model.action_space, spaces.Discrete) else actions
+
+
+def reach(model: MemoPPO) -> tuple[int, float]:
+    """
+    For the first row: how many steps before its first loss step the row starts, and the gradient norm of
+    that first loss step's log-prob with respect to the row's first observation.
+    """
+    model.policy.set_training_mode(True)
+    batch = next(model.rollout_buffer.get(model.batch_size))
+    rows = batch.lstm_states
+    rows.observations.requires_grad_(True)
+    _, log_prob, _ = model.policy.evaluate_actions(batch.observations, discrete(model, batch.actions), rows)
+    log_prob[0].backward()  # the first row's first loss step
+    return int(rows.loss_start[0]), float(rows.observations.grad[0, 0].norm())
+
+
+@pytest.mark.parametrize("prefix", ["window", "grad"])
+def test_a_loss_reaches_a_clue_more_than_one_rollout_earlier(prefix):
+    model = make_model(prefix, prefix_grad_segments=4 if prefix == "window" else None)
+    collect(model, 4)
+    distance, grad = reach(model)
+    # The row starts before the previous rollout began: the clue there is more than one row earlier.
+    assert distance > N_STEPS
+    assert grad > 1e-8
+
+
+@pytest.mark.parametrize("prefix", ["state", "no_grad"])
+def test_constant_prefixes_do_not_reach_earlier_rollouts(prefix):
+    model = make_model(prefix)
+    collect(model, 4)
+    distance, grad = reach(model)
+    if prefix == "state":
+        assert distance == 0  # the row holds only its loss steps
+    else:
+        assert distance > N_STEPS and grad == 0.0
+
+
+def test_window_reach_is_its_segments_before_the_rollout_start():
+    """Window k: rows of continuing trials start at the k-th segment boundary before the rollout start."""
+    model = make_model("window", prefix_grad_segments=2)
+    collect(model, 3)
+    history = model.trial_history.lengths
+    np.testing.assert_array_equal(model.rollout_buffer.window_starts, (history // 4 - 2) * 4)
+    distance, grad = reach(model)  # the only minibatch holds the whole rollout: its first row is env 0's
+    assert distance == history[0] % 4 + 2 * 4
+    assert grad > 1e-8
+
+
+def test_fixed_segment_lengths_hold_until_released():
+    model = make_model("window", seg_jitter=0.5)
+    policy = model.policy
+    draws = set()
+    for _ in range(40):
+        (s,) = policy.fix_segment_lengths()
+        draws.add(s)
+        assert policy.update_segment_lengths == [s]
+    assert draws == {3, 4, 5, 6}  # l_seg 4 +- 50 %, at least l_sum + 1
+    policy.release_segment_lengths()
+    assert policy.update_segment_lengths is None
+
+
+@pytest.mark.parametrize("prefix", ["window", "grad", "state"])
+def test_update_old_policy_is_the_update_segmentation(prefix):
+    """
+    Under segment-length randomisation, the acting log-probs differ from the training path's; with
+    old_policy="update" the recomputed old log-probs equal the training path's, epoch after epoch.
+    """
+    kwargs = dict(prefix_grad_segments=1) if prefix == "window" else {}
+    model = make_model(prefix, seg_jitter=0.5, **kwargs)
+    collect(model, 3)
+    acting = model.rollout_buffer.log_probs.copy()
+    model.policy.fix_segment_lengths()
+    model.policy.update_segment_lengths = [6]  # a training segmentation other than acting's l_seg=4
+    model._recompute_old_policy()
+    recomputed = model.rollout_buffer.log_probs
+    assert np.abs(recomputed - acting).max() > 1e-4  # the segmentation matters for these weights
+    model.policy.set_training_mode(True)
+    for _epoch in range(2):
+        for batch in model.rollout_buffer.get(model.batch_size):
+            with th.no_grad():
+                values, log_prob, _ = model.policy.evaluate_actions(
+                    batch.observations, discrete(model, batch.actions), batch.lstm_states
+                )
+            th.testing.assert_close(log_prob, batch.old_log_prob, atol=TOL, rtol=0)
+            th.testing.assert_close(values.flatten(), batch.old_values, atol=TOL, rtol=0)
+
+
+def test_learn_logs_the_behaviour_gap_and_releases_the_segmentation():
+    model = make_model("window", seg_jitter=0.5, verbose=0)
+    model.learn(2 * N_STEPS * 2)
+    assert model.policy.update_segment_lengths is None
+    assert model.logger.name_to_value["train/old_log_prob_gap"] >= 0.0
+    model = make_model("window", seg_jitter=0.5, old_policy="behaviour")
+    model.learn(2 * N_STEPS * 2)
+    assert "train/old_log_prob_gap" not in model.logger.name_to_value
+
+
+def test_bad_old_policy_is_an_error():
+    with pytest.raises(ValueError, match="old_policy"):
+        make_model("window", old_policy="acting")
+
+
+@pytest.mark.parametrize("window", [0, 1, 3])
+def test_refresh_builds_the_window_states_the_update_would_rebuild(window):
+    """The refresh builds the next update's window states on the way; they equal states rebuilt from scratch."""
+    model = make_model("window", prefix_grad_segments=window, learning_rate=1e-2)
+    model.learn(4 * N_STEPS * 2)
+    starts, stash = model._window_stash
+    fresh = model._window_starts(~np.asarray(model._last_episode_starts, dtype=bool))
+    np.testing.assert_array_equal(starts, fresh)
+    envs = np.flatnonzero(starts > 0).tolist()
+    assert envs
+    rebuilt = model.rebuild_state(envs, starts[envs])
+    chosen = stash.pi.select(envs)
+    for name in ("seg_len", "mem_len", "n_segments", "trial_step"):
+        assert th.equal(getattr(chosen, name), getattr(rebuilt.pi, name)), name
+    # The acting state continued from the window states equals the acting state rebuilt in one pass.
+    ongoing = [e for e in range(model.n_envs) if not model._last_episode_starts[e]]
+    one_pass = model.rebuild_state(ongoing)
+    obs = th.as_tensor(model._last_obs[ongoing])
+    no_reset = th.zeros(len(ongoing), dtype=th.bool)
+    model.policy.set_training_mode(False)
+    with th.no_grad():
+        _, v_a, lp_a, _ = model.policy.forward(obs, model._last_lstm_states.select(ongoing), no_reset, deterministic=True)
+        _, v_b, lp_b, _ = model.policy.forward(obs, one_pass, no_reset, deterministic=True)
+    th.testing.assert_close(v_a, v_b, atol=TOL, rtol=0)
+    th.testing.assert_close(lp_a, lp_b, atol=TOL, rtol=0)
