@@ -43,6 +43,7 @@ from typing import Any
 
 import numpy as np
 
+from sb3_memo.common.stats import seed_summary
 from sb3_memo.zoo import CONFIG_DIR
 
 CHECKPOINTS = (0.25, 0.5, 0.75)  # fractions of the budget reported beside the final evaluation
@@ -590,9 +591,9 @@ def _fmt(value: float | None, spec: str) -> str:
 
 
 # ------------------------------------------------------------------ 4. summary and outputs
-def _mean_std(values: list[float]) -> dict[str, float] | None:
-    values = [v for v in values if v is not None]
-    return {"mean": float(np.mean(values)), "std": float(np.std(values)), "n": len(values)} if values else None
+def _mean_std(values: list[float]) -> dict[str, Any] | None:
+    # Per-seed values, mean, sample std (ddof=1), IQM and its bootstrap interval (see sb3_memo.common.stats).
+    return seed_summary(values)
 
 
 def _evaluation_at(run: dict[str, Any], env_steps: float) -> dict[str, Any] | None:
@@ -682,11 +683,25 @@ def _pm(stat: dict[str, float] | None, spec: str = ".3g") -> str:
     return "—" if stat is None else f"{_num(stat['mean'], spec)} ± {_num(stat['std'], spec)}"
 
 
+def _iqm(stat: dict[str, Any] | None, spec: str = ".3g") -> str:
+    if stat is None:
+        return "—"
+    low, high = stat["iqm_ci"]
+    return f"{_num(stat['iqm'], spec)} [{_num(low, spec)}, {_num(high, spec)}]"
+
+
+def _per_seed(stat: dict[str, Any] | None, spec: str = ".3g") -> str:
+    return "—" if stat is None else ", ".join(_num(v, spec) for v in stat["values"])
+
+
 def summary_table(summary: dict[str, Any], env_id: str, seeds: int, timesteps: int) -> Any:
     """The final rich table, one row per algorithm, mean ± std over seeds; checkpoints before ``timesteps``."""
     from rich.table import Table
 
-    table = Table(title=f"{env_id}: eval return, mean ± std over {seeds} seed(s)", title_justify="left")
+    table = Table(
+        title=f"{env_id}: eval return, mean ± sample std over {seeds} seed(s); IQM with a 95% bootstrap interval",
+        title_justify="left",
+    )
     reference = next((s for s in summary.values() if s["done"]), next(iter(summary.values())))
     table.add_column("algo")
     table.add_column("runs", justify="right")
@@ -699,6 +714,8 @@ def summary_table(summary: dict[str, Any], env_id: str, seeds: int, timesteps: i
             shown.append(k)
             table.add_column(f"@{steps:,}", justify="right")
     table.add_column("final", justify="right")
+    table.add_column("final IQM [95% CI]", justify="right")
+    table.add_column("final per seed", justify="right")
     show_success = any(s["success"] is not None for s in summary.values())
     show_spl = any(s["spl"] is not None for s in summary.values())
     if show_success:
@@ -711,6 +728,7 @@ def summary_table(summary: dict[str, Any], env_id: str, seeds: int, timesteps: i
         table.add_column(column, justify="right")
     for algo, s in summary.items():
         row = [algo, f"{s['done']}/{s['runs']}", *(_pm(s["checkpoints"][k]["return"]) for k in shown), _pm(s["final"])]
+        row += [_iqm(s["final"]), _per_seed(s["final"])]
         if show_success:
             row.append(_pm(s["success"], ".2f"))
         if show_spl:

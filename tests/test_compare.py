@@ -108,7 +108,10 @@ def test_summary_and_outputs_keep_finished_runs_of_an_interrupted_comparison(tmp
     ]
     summary = compare.summarize(runs, ["memo_ppo", "ppo_lstm"], timesteps=400, threshold=0.9)
     memo, lstm = summary["memo_ppo"], summary["ppo_lstm"]
-    assert memo["final"]["mean"] == pytest.approx(0.9) and memo["final"]["std"] == pytest.approx(0.1)
+    assert memo["final"]["mean"] == pytest.approx(0.9) and memo["final"]["std"] == pytest.approx(0.1 * 2**0.5)  # ddof=1
+    assert memo["final"]["values"] == [1.0, 0.8] and memo["final"]["iqm"] == pytest.approx(0.9)
+    lo, hi = memo["final"]["iqm_ci"]
+    assert 0.8 <= lo <= 0.9 <= hi <= 1.0
     assert [c["env_steps"] for c in memo["checkpoints"]] == [100, 200, 300]
     assert memo["steps_to_threshold"]["reached"] == 1 and memo["steps_to_threshold"]["env_steps"]["mean"] == 300
     assert (lstm["runs"], lstm["done"], lstm["steps_to_threshold"]["reached"]) == (2, 1, 0)
