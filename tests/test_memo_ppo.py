@@ -332,7 +332,8 @@ def test_memory_logging_and_tensorboard(tmp_path):
     [
         (dict(policy_kwargs=dict(memory_kwargs=dict(l_seg=4, l_sum=4))), "l_sum < l_seg"),
         (dict(policy_kwargs=dict(memory_kwargs=dict(varient="memo"))), "Unknown memory_kwargs"),
-        (dict(batch_size=1000, n_steps=16), "cannot be met"),
+        (dict(batch_size=0, n_steps=16), "batch_size must be >= 1"),
+        (dict(old_policy="acting"), "Unknown old_policy"),
         (dict(train_prefix="cached"), "Unknown train_prefix"),
         (dict(train_prefix="state", prefix_grad_segments=2), "prefix_grad_segments"),
         (dict(max_history=0), "max_history"),
@@ -389,3 +390,92 @@ def test_a_remainder_of_one_transition_is_not_its_own_minibatch():
     assert all(th.isfinite(p).all() for p in model.policy.parameters())
     sizes = [len(b.actions) for b in model.rollout_buffer.get(model.batch_size)]
     assert sum(sizes) == 33 and min(sizes) > 1
+
+
+# ---------------------------------------------------------------------- predict() guards
+def test_predict_advances_every_memory_core():
+    """With a critic core of its own, predict() advances both cores: the state stays one trial."""
+    model = MemoPPO(
+        "MlpPolicy", "CartPole-v1", n_steps=16, batch_size=16, policy_kwargs={**tiny_kwargs(), "shared_memory": False}
+    )
+    env = model.get_env()
+    obs, state = env.reset(), None
+    for _ in range(6):
+        _, state = model.predict(obs, state=state, episode_start=np.zeros(1, dtype=bool))
+    assert int(state.pi.trial_step[0]) == int(state.vf.trial_step[0]) == 6
+    # A value computed from the predicted state equals one from a state that acted with forward().
+    acted = model.policy.initial_state(1)
+    obs = env.reset()
+    states = [model.policy.initial_state(1), acted]
+    with th.no_grad():
+        for _ in range(3):
+            obs_t = th.as_tensor(obs)
+            model.policy.predict(obs, state=states[0], episode_start=np.zeros(1, dtype=bool))
+            model.policy.forward(obs_t, states[1], th.zeros(1, dtype=th.bool))
+            obs = env.step(np.zeros(1, dtype=np.int64))[0]
+        v0 = model.policy.predict_values(th.as_tensor(obs), states[0].clone(), th.zeros(1, dtype=th.bool))
+        v1 = model.policy.predict_values(th.as_tensor(obs), states[1].clone(), th.zeros(1, dtype=th.bool))
+    th.testing.assert_close(v0, v1)
+
+
+@pytest.mark.parametrize("length", [0, 1, 3])
+def test_predict_checks_the_length_of_episode_start(length):
+    model = MemoPPO("MlpPolicy", make_vec_env("CartPole-v1", n_envs=2), n_steps=16, batch_size=16, policy_kwargs=tiny_kwargs())
+    obs = model.get_env().reset()
+    with pytest.raises(ValueError, match="episode_start has"):
+        model.predict(obs, episode_start=np.zeros(length, dtype=bool))
+
+
+def test_predict_rejects_a_nan_observation_and_the_state_stays_usable():
+    model = MemoPPO("MlpPolicy", "CartPole-v1", n_steps=16, batch_size=16, policy_kwargs=tiny_kwargs())
+    obs = model.get_env().reset()
+    _, state = model.predict(obs)
+    bad = obs.copy()
+    bad[0, 0] = np.nan
+    with pytest.raises(ValueError, match="NaN or inf observation"):
+        model.predict(bad, state=state)
+    _, state = model.predict(obs, state=state, episode_start=np.ones(1, dtype=bool))
+    assert all(th.isfinite(t).all() for t in (state.pi.k, state.pi.v))
+
+
+@pytest.mark.parametrize(
+    "other",
+    [dict(d_model=32), dict(n_layers=2), dict(l_seg=16), dict(l_sum=4), dict(variant="rmt")],
+)
+def test_predict_rejects_a_state_of_another_memory(other):
+    model = MemoPPO("MlpPolicy", "CartPole-v1", n_steps=16, batch_size=16, policy_kwargs=tiny_kwargs())
+    stranger = MemoPPO("MlpPolicy", "CartPole-v1", n_steps=16, batch_size=16, policy_kwargs=tiny_kwargs(**other))
+    obs = model.get_env().reset()
+    _, state = stranger.predict(obs)
+    key = next(iter(other))
+    with pytest.raises(ValueError, match=f"another memory config: {key}="):
+        model.predict(obs, state=state)
+
+
+def test_predict_rejects_a_state_without_the_critic_core():
+    shared = MemoPPO("MlpPolicy", "CartPole-v1", n_steps=16, batch_size=16, policy_kwargs=tiny_kwargs())
+    separate = MemoPPO(
+        "MlpPolicy", "CartPole-v1", n_steps=16, batch_size=16, policy_kwargs={**tiny_kwargs(), "shared_memory": False}
+    )
+    obs = shared.get_env().reset()
+    _, state = shared.predict(obs)
+    with pytest.raises(ValueError, match="separate critic"):
+        separate.predict(obs, state=state)
+
+
+class NaNAtEndEnv(ObsSpaceEnv):
+    """Finite observations, except the terminal observation of each episode (or the rollout's last new_obs)."""
+
+    def step(self, action):
+        obs, reward, terminated, truncated, info = super().step(action)
+        if self.t >= 10:
+            return np.full_like(obs, np.nan), reward, False, True, info  # truncated: bootstrapped from it
+        return obs, reward, terminated, truncated, info
+
+
+def test_nan_in_the_observations_memo_ppo_bootstraps_from_is_caught():
+    env = DummyVecEnv([lambda: NaNAtEndEnv(spaces.Box(-1, 1, (2,)))])
+    model = MemoPPO("MlpPolicy", env, n_steps=16, batch_size=16, policy_kwargs=tiny_kwargs())
+    with pytest.raises(ValueError, match="NaN or inf observation"):
+        model.learn(32)
+    assert all(th.isfinite(p).all() for p in model.policy.parameters())

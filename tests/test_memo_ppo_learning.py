@@ -54,7 +54,7 @@ def score(model) -> float:
     return mean
 
 
-@pytest.mark.parametrize("train_prefix", ["grad", "state"])
+@pytest.mark.parametrize("train_prefix", ["window", "grad", "state"])
 def test_memo_ppo_solves_cue_recall_where_memoryless_ppo_cannot(train_prefix):
     memory = dict(d_model=32, n_layers=1, n_heads=2, d_ff=64, l_seg=8, l_sum=2)  # delay 12 > l_seg: needs a summary
     memo = MemoPPO(

@@ -197,13 +197,16 @@ class MemoActorCriticPolicy(ActorCriticPolicy):
     def _step_latents(
         self, obs: PyTorchObs, state: MemoStates, episode_starts: th.Tensor, actor: bool = True, critic: bool = True
     ) -> tuple[th.Tensor | None, th.Tensor | None]:
-        """One cached memory step; updates ``state`` in place. Returns the actor and critic latents."""
+        """
+        One cached memory step of every core (all advance, so ``state`` stays one consistent trial); updates
+        ``state`` in place. Returns the actor and critic latents (``None`` where not asked for).
+        """
         episode_starts = th.as_tensor(episode_starts, device=self.device).bool().reshape(-1)
         inner = self._inner_starts(obs)
         x = self.memory_in(self._features(obs, self.pi_features_extractor))
         trunk = self.memory.step(x, state.pi, episode_starts, inner)
         trunk_vf = trunk
-        if self.critic_memory is not None and critic:
+        if self.critic_memory is not None:
             x_vf = self.critic_memory_in(self._features(obs, self.vf_features_extractor))
             trunk_vf = self.critic_memory.step(x_vf, state.vf, episode_starts, inner)
         latent_pi = self.mlp_extractor.forward_actor(trunk) if actor else None
@@ -299,9 +302,18 @@ class MemoActorCriticPolicy(ActorCriticPolicy):
             raise ValueError(
                 f"state holds {state.pi.batch_size} envs but the observation batch has {n_envs}; pass state=None."
             )
+        else:
+            self.check_state(state)
+        self._check_finite_observation(obs_tensor)
         if episode_start is None:
             episode_start = np.zeros(n_envs, dtype=bool)
-        episode_start = th.as_tensor(np.asarray(episode_start), device=self.device).bool().reshape(-1)
+        episode_start = np.asarray(episode_start).reshape(-1)
+        if episode_start.shape[0] != n_envs:
+            raise ValueError(
+                f"episode_start has {episode_start.shape[0]} entries but the observation batch has {n_envs} envs: "
+                "pass one flag per env (the previous step's dones)."
+            )
+        episode_start = th.as_tensor(episode_start, device=self.device).bool()
         with th.no_grad():
             actions, state = self._predict(obs_tensor, state, episode_start, deterministic=deterministic)
         actions = actions.cpu().numpy().reshape((-1, *self.action_space.shape))
@@ -313,6 +325,37 @@ class MemoActorCriticPolicy(ActorCriticPolicy):
         if not vectorized_env:
             actions = actions.squeeze(axis=0)
         return actions, state
+
+    def check_state(self, state: MemoStates) -> None:
+        """
+        Raise a ``ValueError`` naming the fix if ``state`` was not made for this policy's memory.
+
+        :param state: A state returned by :meth:`predict` or :meth:`initial_state`.
+        """
+        if (state.vf is None) != (self.critic_memory is None):
+            raise ValueError(
+                "state was made for a policy with "
+                f"{'a shared' if state.vf is None else 'a separate critic'} memory, this one has "
+                f"{'a shared' if self.critic_memory is None else 'a separate critic'} memory: pass state=None."
+            )
+        for core, part in zip((self.memory, self.critic_memory), (state.pi, state.vf), strict=True):
+            if part is None:
+                continue
+            layout = ("variant", "d_model", "n_layers", "n_heads", "l_seg", "l_sum", "stream_window")
+            differ = [f"{k}={getattr(part.config, k)!r} (model: {getattr(core.config, k)!r})" for k in layout]
+            differ = [d for d, k in zip(differ, layout, strict=True) if getattr(part.config, k) != getattr(core.config, k)]
+            if differ:
+                raise ValueError(f"state was made for another memory config: {', '.join(differ)}; pass state=None.")
+
+    @staticmethod
+    def _check_finite_observation(obs: PyTorchObs) -> None:
+        for key, value in obs.items() if isinstance(obs, dict) else [(None, obs)]:
+            if value.is_floating_point() and not th.isfinite(value).all():
+                where = f" (key {key!r})" if key is not None else ""
+                raise ValueError(
+                    f"predict() got a NaN or inf observation{where}: fix its source (the memory would carry it into "
+                    "every later step of the trial)."
+                )
 
     # ------------------------------------------------------------------ training and refresh path
     def _memory_paths(self) -> list[tuple[MemoTransformer, nn.Linear, BaseFeaturesExtractor]]:

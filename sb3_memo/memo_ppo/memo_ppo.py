@@ -37,7 +37,7 @@ from sb3_memo.memo_ppo.policies import CnnMemoPolicy, MemoPolicy, MlpMemoPolicy,
 SelfMemoPPO = TypeVar("SelfMemoPPO", bound="MemoPPO")
 
 OLD_POLICY_MODES = ("update", "behaviour")
-DEFAULT_WINDOW_SEGMENTS = 2
+DEFAULT_WINDOW_SEGMENTS = 1
 SUPPORTED_OBSERVATION_SPACES = (spaces.Box, spaces.Discrete, spaces.MultiDiscrete, spaces.MultiBinary, spaces.Dict)
 SUPPORTED_ACTION_SPACES = (spaces.Box, spaces.Discrete, spaces.MultiDiscrete, spaces.MultiBinary)
 
@@ -347,6 +347,7 @@ class MemoPPO(RecurrentPPO):
                     and infos[idx].get("terminal_observation") is not None
                     and infos[idx].get("TimeLimit.truncated", False)
                 ):
+                    self._check_finite(_batch_of_one(infos[idx]["terminal_observation"]), env_idx=idx)
                     terminal_obs = self.policy.obs_to_tensor(infos[idx]["terminal_observation"])[0]
                     with th.no_grad():
                         no_reset = th.zeros(1, dtype=th.bool, device=self.device)
@@ -357,6 +358,7 @@ class MemoPPO(RecurrentPPO):
             self._last_obs = new_obs
             self._last_episode_starts = dones
 
+        self._check_finite(new_obs)  # bootstrapped from below: checked like every acted-on observation
         with th.no_grad():
             # The last observation is acted on in the next rollout: peek at its value on a copy of the state.
             episode_starts = th.tensor(dones, dtype=th.bool, device=self.device)
@@ -372,10 +374,12 @@ class MemoPPO(RecurrentPPO):
         callback.on_rollout_end()
         return True
 
-    def _check_finite(self, obs: np.ndarray | dict[str, np.ndarray]) -> None:
+    def _check_finite(self, obs: np.ndarray | dict[str, np.ndarray], env_idx: int | None = None) -> None:
         for key, value in obs.items() if isinstance(obs, dict) else [(None, obs)]:
+            value = np.asarray(value)
             if np.issubdtype(value.dtype, np.floating) and not np.isfinite(value).all():
-                env_idx = int(np.flatnonzero(~np.isfinite(value.reshape(len(value), -1)).all(axis=1))[0])
+                if env_idx is None:
+                    env_idx = int(np.flatnonzero(~np.isfinite(value.reshape(len(value), -1)).all(axis=1))[0])
                 where = f" (key {key!r})" if key is not None else ""
                 raise ValueError(
                     f"Env {env_idx} returned a NaN or inf observation{where} at timestep {self.num_timesteps}: "
@@ -528,6 +532,11 @@ class MemoPPO(RecurrentPPO):
 
     def _excluded_save_params(self) -> list[str]:
         return [*super()._excluded_save_params(), "trial_history", "_window_stash"]
+
+
+def _batch_of_one(obs: np.ndarray | dict[str, np.ndarray]) -> np.ndarray | dict[str, np.ndarray]:
+    """One env's observation as a batch of one (for the finiteness check)."""
+    return {key: np.asarray(value)[None] for key, value in obs.items()} if isinstance(obs, dict) else np.asarray(obs)[None]
 
 
 def _steps(obs: np.ndarray | dict[str, np.ndarray], begin: int, end: int) -> np.ndarray | dict[str, np.ndarray]:
