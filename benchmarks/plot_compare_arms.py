@@ -27,7 +27,7 @@ def main() -> None:
     parser.add_argument("--title", default="")
     parser.add_argument("--ylabel", default="eval return")
     args = parser.parse_args()
-    arms = [a.split("=", 1) for a in args.arms]
+    arms = [a.rsplit("=", 1) for a in args.arms]
     fig, axes = plt.subplots(1, len(arms), figsize=(3.6 * len(arms), 3.0), sharey=True, squeeze=False)
     for ax, (label, folder) in zip(axes[0], arms, strict=True):
         results = json.loads((Path(folder) / "results.json").read_text())

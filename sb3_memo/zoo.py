@@ -115,7 +115,7 @@ def make_memo_sampler(variants: Sequence[str]) -> Callable[[optuna.Trial, int, i
             "max_grad_norm": trial.suggest_float("max_grad_norm", 0.3, 2.0),
             "net_arch": trial.suggest_categorical("net_arch", list(NET_ARCHS)),
             "activation_fn": trial.suggest_categorical("activation_fn", list(ACTIVATIONS)),
-            "train_prefix": trial.suggest_categorical("train_prefix", ["state", "grad"]),
+            "train_prefix": trial.suggest_categorical("train_prefix", ["window", "state", "grad"]),
             "d_model": trial.suggest_categorical("d_model", [32, 64, 128]),
             "n_layers": trial.suggest_int("n_layers", 1, 3),
             "n_heads": trial.suggest_categorical("n_heads", [2, 4]),  # head_dim 8..64: even, as RoPE needs

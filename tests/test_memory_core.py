@@ -88,7 +88,7 @@ def test_without_tbptt_every_segment_gets_gradient():
 
 
 def test_segment_length_randomised_only_in_training():
-    model = make(variant="memo")
+    model = make(variant="memo", seg_jitter=0.2)
     model.config.l_seg = 50  # widen the range to see the distribution (config fields stay validated values)
     model.train()
     draws = {model.draw_segment_length() for _ in range(400)}
@@ -138,6 +138,8 @@ def test_bad_configs_raise_with_the_fix(kwargs, match):
 def test_paper_preset():
     cfg = MemoConfig.paper()
     assert (cfg.n_layers, cfg.n_heads, cfg.d_model, cfg.d_ff, cfg.l_seg, cfg.l_sum) == (4, 8, 256, 1024, 256, 32)
+    assert (cfg.seg_jitter, cfg.depth_dropout) == (0.2, 0.1)
+    assert MemoConfig().seg_jitter == 0.0  # the default: no randomisation (see the docs' learning page)
     assert MemoConfig.paper(variant="memo", stream_window=1024).memory_budget == 24 * 32
 
 

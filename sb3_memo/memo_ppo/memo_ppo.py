@@ -73,16 +73,19 @@ class MemoPPO(RecurrentPPO):
     :param seed: Seed for the pseudo random generators.
     :param device: Device (cpu, cuda, ...).
     :param train_prefix: How a training row uses the part of its trial before its loss steps:
-        ``"grad"`` re-runs it with gradients through every summary (the paper's recipe); ``"no_grad"``
-        re-runs it under ``no_grad``; ``"state"`` starts the row from the acting state stored at the row's
-        start (the refreshed rollout-start state, or a later one: a constant prefix, cheapest, like
-        RecurrentPPO's stored states; rows then start mid-segment). ``"state"`` is the default because it
-        was the fastest in ``sb3-memo bench throughput`` (see the docs' MemoPPO page); ``"grad"`` is the
-        paper's recipe and costs more as trials grow.
+        ``"window"`` (the default) re-runs, with gradients through every summary, this rollout's part of the
+        trial and the last ``prefix_grad_segments`` segments before it (default 1), continuing the acting
+        state at that segment boundary, a constant rebuilt with the current weights: a loss reaches every
+        summary written in its rollout and at least one segment before it, at a cost that does not grow with
+        the trial. ``"grad"`` re-runs the trial from its first step with gradients through every summary (the
+        paper's Algorithm 2 with unbounded reach; costs more as trials grow); ``"no_grad"`` re-runs it under
+        ``no_grad``; ``"state"`` starts the row from the acting state stored at the row's start (a constant
+        prefix, cheapest, like RecurrentPPO's stored states: a loss reaches no summary written before its
+        row). The docs' learning page has the measurements behind the default.
     :param prefix_grad_segments: With ``train_prefix="grad"``, keep gradients only through the last ``k``
         segments before the loss steps (the rest of the prefix runs under ``no_grad``); ``None``: all.
         With ``train_prefix="window"``, the number of segments before the rollout start that keep gradients
-        (``None``: :data:`DEFAULT_WINDOW_SEGMENTS`).
+        (``None``: 1).
     :param max_history: Most steps of trial history kept per env (``None``: unbounded); truncation is
         logged under ``memory/history_truncated_steps``.
     :param old_policy: Where PPO's "old" log-probabilities and values come from. ``"update"``: each update
@@ -135,7 +138,7 @@ class MemoPPO(RecurrentPPO):
         verbose: int = 0,
         seed: int | None = None,
         device: th.device | str = "auto",
-        train_prefix: str = "state",
+        train_prefix: str = "window",
         prefix_grad_segments: int | None = None,
         max_history: int | None = None,
         refresh: bool = True,
@@ -285,7 +288,7 @@ class MemoPPO(RecurrentPPO):
                 f"With train_prefix={self.train_prefix!r}, a training row holds at most {chunk_len} loss steps "
                 f"(min(n_steps, batch_size)) but a summary is written every l_seg={l_seg} steps: the summary writer "
                 f"gets gradients only when a row writes and then reads a summary. Use n_steps and batch_size >= "
-                f"{2 * l_seg}, or train_prefix='grad'.",
+                f"{2 * l_seg}, or train_prefix='window' or 'grad'.",
                 stacklevel=3,
             )
 

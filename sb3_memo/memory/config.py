@@ -30,8 +30,11 @@ class MemoConfig:
     :param l_seg: Segment length: a summary is written every ``l_seg`` steps (memo and rmt).
     :param l_sum: Number of summary tokens written at each segment close (memo and rmt).
     :param seg_jitter: Segment-length randomisation for training: each ``forward_trials`` call in
-        training mode draws one length uniformly in ``[(1 - seg_jitter) l_seg, (1 + seg_jitter) l_seg]``.
-        Acting, eval mode and refresh always use ``l_seg``. ``0`` turns it off.
+        training mode draws one length uniformly in ``[(1 - seg_jitter) l_seg, (1 + seg_jitter) l_seg]``
+        (MemoPPO draws once per update). Acting, eval mode and refresh always use ``l_seg``. ``0`` (the
+        default) turns it off: at ``0.2`` (the paper's, in :meth:`paper`) the long-recall probe of the docs'
+        learning page needed 1.3x to over 3.7x the updates, and the trained policy's log-probabilities
+        moved up to 0.4 nats from the acting policy's.
     :param dropout: Dropout on attention weights and on both residual branches (training only).
     :param depth_dropout: Probability of skipping a whole block (both residual branches) for a
         training forward call, one draw per block per call. Kept blocks are rescaled by
@@ -58,7 +61,7 @@ class MemoConfig:
     mlp: str = "gelu"
     l_seg: int = 64
     l_sum: int = 8
-    seg_jitter: float = 0.2
+    seg_jitter: float = 0.0
     dropout: float = 0.0
     depth_dropout: float = 0.0
     inter_episode_attention: bool = True
@@ -74,12 +77,15 @@ class MemoConfig:
     @classmethod
     def paper(cls, **overrides: Any) -> MemoConfig:
         """
-        The paper's preset: 4 layers, 8 heads, ``d_model=256``, gated MLP of 1024, ``l_seg=256``, ``l_sum=32``.
+        The paper's preset: 4 layers, 8 heads, ``d_model=256``, gated MLP of 1024, ``l_seg=256``, ``l_sum=32``,
+        segment randomisation of ±20 % and depth dropout of 0.1 (the paper's hyperparameter table).
 
         :param overrides: Fields to change, e.g. ``variant="fct"``.
         :return: The validated config.
         """
-        preset = dict(d_model=256, n_layers=4, n_heads=8, d_ff=1024, mlp="gated", l_seg=256, l_sum=32)
+        preset = dict(
+            d_model=256, n_layers=4, n_heads=8, d_ff=1024, mlp="gated", l_seg=256, l_sum=32, seg_jitter=0.2, depth_dropout=0.1
+        )
         preset.update(overrides)
         return cls(**preset)
 
