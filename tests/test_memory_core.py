@@ -182,3 +182,29 @@ def test_unbounded_memory_grows_and_stays_exact():
     assert state.mem_capacity > cap0
     trained, _ = model.forward_trials(xs)
     th.testing.assert_close(acted, trained, atol=1e-5, rtol=0)
+
+
+@pytest.mark.parametrize(
+    "bad,match",
+    [
+        (dict(d_model=32.0), "d_model must be an integer"),
+        (dict(l_seg="8"), "l_seg must be an integer"),
+        (dict(n_layers=True), "n_layers must be an integer"),
+        (dict(stream_window=100.5), "stream_window must be an integer"),
+        (dict(rope_base=0), "rope_base must be > 1"),
+        (dict(norm_eps=-1), "norm_eps must be > 0"),
+        (dict(dropout="0.1"), "dropout must be a number"),
+        (dict(seg_jitter=float("nan")), "seg_jitter must be finite"),
+        (dict(direct_kv=1), "direct_kv must be True or False"),
+    ],
+)
+def test_config_types_and_ranges_are_checked(bad, match):
+    with pytest.raises(ValueError, match=match):
+        MemoConfig(**bad)
+
+
+def test_config_accepts_numpy_integers():
+    import numpy as np
+
+    cfg = MemoConfig(d_model=np.int64(32), l_seg=np.int32(16), l_sum=4)
+    assert type(cfg.d_model) is int and type(cfg.l_seg) is int

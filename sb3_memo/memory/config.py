@@ -6,6 +6,8 @@ import dataclasses
 from dataclasses import dataclass
 from typing import Any, Literal
 
+import numpy as np
+
 Variant = Literal["memo", "rmt", "fct"]
 VARIANTS: tuple[str, ...] = ("memo", "rmt", "fct")
 MLP_KINDS: tuple[str, ...] = ("gelu", "gated")
@@ -124,9 +126,36 @@ class MemoConfig:
 
     def validate(self) -> None:
         """Raise a ``ValueError`` naming the fix for any inconsistent setting."""
+        self._validate_types()
         self._validate_sizes()
         self._validate_segments()
         self._validate_options()
+
+    def _validate_types(self) -> None:
+        # bool is an int subclass and numpy ints are not: check what torch's shapes will accept.
+        integers = ("d_model", "n_layers", "n_heads", "d_ff", "l_seg", "l_sum")
+        optional_integers = ("tbptt_segments", "stream_window")
+        for name in integers + optional_integers:
+            value = getattr(self, name)
+            if value is None and name in optional_integers:
+                continue
+            if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
+                raise ValueError(f"{name} must be an integer, got {value!r} ({type(value).__name__}): write e.g. {name}=8.")
+            setattr(self, name, int(value))
+        for name in ("seg_jitter", "dropout", "depth_dropout", "rope_base", "norm_eps"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)):
+                raise ValueError(f"{name} must be a number, got {value!r} ({type(value).__name__}).")
+            if not np.isfinite(value):
+                raise ValueError(f"{name} must be finite, got {value}.")
+            setattr(self, name, float(value))
+        for name in ("inter_episode_attention", "direct_kv"):
+            if not isinstance(getattr(self, name), (bool, np.bool_)):
+                raise ValueError(f"{name} must be True or False, got {getattr(self, name)!r}.")
+        if self.rope_base <= 1.0:
+            raise ValueError(f"rope_base must be > 1 (RoPE's frequency base, default 10000), got {self.rope_base}.")
+        if self.norm_eps <= 0.0:
+            raise ValueError(f"norm_eps must be > 0 (RMSNorm's epsilon, default 1e-6), got {self.norm_eps}.")
 
     def _validate_sizes(self) -> None:
         if self.variant not in VARIANTS:
