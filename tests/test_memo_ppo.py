@@ -479,3 +479,25 @@ def test_nan_in_the_observations_memo_ppo_bootstraps_from_is_caught():
     with pytest.raises(ValueError, match="NaN or inf observation"):
         model.learn(32)
     assert all(th.isfinite(p).all() for p in model.policy.parameters())
+
+
+def test_load_of_another_algorithms_file_names_it(tmp_path):
+    from sb3_contrib import RecurrentPPO
+    from stable_baselines3 import PPO
+
+    RecurrentPPO("MlpLstmPolicy", "CartPole-v1", n_steps=16, batch_size=16).save(tmp_path / "rppo")
+    PPO("MlpPolicy", "CartPole-v1", n_steps=16, batch_size=16).save(tmp_path / "ppo")
+    with pytest.raises(ValueError, match="RecurrentActorCriticPolicy model, not a MemoPPO one"):
+        MemoPPO.load(tmp_path / "rppo.zip")
+    with pytest.raises(ValueError, match="ActorCriticPolicy model, not a MemoPPO one"):
+        MemoPPO.load(tmp_path / "ppo.zip")
+
+
+def test_load_without_reset_warns_that_trials_restart(tmp_path):
+    model = MemoPPO("MlpPolicy", "CartPole-v1", n_steps=16, batch_size=16, policy_kwargs=tiny_kwargs())
+    model.learn(32)
+    model.save(tmp_path / "memo")
+    with pytest.warns(UserWarning, match="ongoing trials' memory"):
+        loaded = MemoPPO.load(tmp_path / "memo.zip", env=model.get_env(), force_reset=False)
+    assert loaded._last_episode_starts.all()
+    loaded.learn(32, reset_num_timesteps=False)

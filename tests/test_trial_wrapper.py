@@ -298,3 +298,25 @@ def test_evaluate_in_context_curve():
     # A memoryless side choice succeeds half the time at every episode index.
     assert curve["return"].shape == (5,) and np.all(np.abs(curve["return"] - 0.5) < 0.12)
     np.testing.assert_array_equal(curve["return"], curve["success"])
+
+
+class NoOptionsEnv(ScriptedEnv):
+    def reset(self, seed=None):  # an env written before Gymnasium's options argument
+        return super().reset(seed=seed)
+
+
+class OldApiResetEnv(ScriptedEnv):
+    def reset(self, *, seed=None, options=None):  # the old Gym API: the observation alone
+        return super().reset(seed=seed, options=options)[0]
+
+
+def test_reset_without_options_names_the_fix():
+    env = TrialWrapper(NoOptionsEnv(), trial_episodes=2)
+    with pytest.raises(TypeError, match=r"add the two keyword arguments"):
+        env.reset()
+
+
+def test_old_api_reset_is_not_mis_unpacked():
+    env = TrialWrapper(OldApiResetEnv(), trial_episodes=2)
+    with pytest.raises(TypeError, match="old Gym API"):
+        env.reset()

@@ -222,6 +222,27 @@ class TrialWrapper(gym.Wrapper):
             out[name] = np.array([value], dtype=np.float32)
         return out
 
+    def _reset_inner(self, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[Any, dict[str, Any]]:
+        """The inner env's ``reset``, with a clear error for envs that do not follow Gymnasium's reset API."""
+        try:
+            result = self.env.reset(seed=seed, options=options)
+        except TypeError as error:
+            if "options" not in str(error) and "seed" not in str(error):
+                raise
+            raise TypeError(
+                f"TrialWrapper resets the inner env with reset(seed=..., options={options}), but "
+                f"{type(self.env.unwrapped).__name__}.reset does not accept them ({error}). Gymnasium's API is "
+                "reset(self, *, seed=None, options=None) -> (obs, info): add the two keyword arguments (an env may "
+                "ignore options; each episode is then a new task)."
+            ) from error
+        if not (isinstance(result, tuple) and len(result) == 2 and isinstance(result[1], dict)):
+            raise TypeError(
+                f"{type(self.env.unwrapped).__name__}.reset returned {type(result).__name__}, not (obs, info): "
+                "that is the old Gym API. Return (obs, info) as Gymnasium does, or wrap the env in "
+                "shimmy's GymV21CompatibilityV0."
+            )
+        return result
+
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[Any, dict[str, Any]]:
         """
         Start a trial: reset the inner env with ``{"new_task": True, **options}`` and zero the features.
@@ -230,7 +251,7 @@ class TrialWrapper(gym.Wrapper):
         :param options: extra inner reset options (``{"new_task": False}`` replays the current task)
         :return: the first observation and the inner env's reset info
         """
-        obs, info = self.env.reset(seed=seed, options={"new_task": True, **(options or {})})
+        obs, info = self._reset_inner(seed=seed, options={"new_task": True, **(options or {})})
         self._trial_step = 0
         self._episode_index = 0
         self._episode_return = 0.0
@@ -256,7 +277,7 @@ class TrialWrapper(gym.Wrapper):
             self._episode_index += 1
             self._episode_return = 0.0
             self._episode_length = 0
-            obs, _ = self.env.reset(options={"new_task": False})
+            obs, _ = self._reset_inner(options={"new_task": False})
         if self.trial_steps is not None:
             trial_over = self._trial_step >= self.trial_steps
         else:

@@ -533,6 +533,44 @@ class MemoPPO(RecurrentPPO):
             progress_bar=progress_bar,
         )
 
+    @classmethod
+    def load(cls, path, env=None, device="auto", custom_objects=None, print_system_info=False, force_reset=True, **kwargs):
+        """
+        Load a saved MemoPPO (SB3's ``load``; see its parameters). A file that holds another algorithm's model
+        (RecurrentPPO, PPO, ...) is a ``ValueError`` naming it. The trial history and the acting memory are not
+        saved: the loaded model starts every env's trial afresh (``force_reset=True``, SB3's default, resets
+        the env; with ``force_reset=False`` it warns, and the envs' ongoing episodes continue as new trials).
+
+        :param path: The saved file.
+        :param env: The env to continue with (see SB3's ``load``).
+        :param device: Device to load onto.
+        :param custom_objects: Objects to replace on load (see SB3's ``load``).
+        :param print_system_info: Print the saving and loading systems' info.
+        :param force_reset: Reset the env before the next ``learn``.
+        :param kwargs: Attributes to set on the loaded model.
+        :return: The model.
+        """
+        from stable_baselines3.common.save_util import load_from_zip_file
+
+        data, _, _ = load_from_zip_file(path, device="cpu", custom_objects={"learning_rate": 0.0, "lr_schedule": None})
+        policy_class = data.get("policy_class") if data else None
+        if isinstance(policy_class, type) and not issubclass(policy_class, MemoActorCriticPolicy):
+            raise ValueError(
+                f"{path} holds a {policy_class.__name__} model, not a MemoPPO one: load it with the algorithm that "
+                "saved it (e.g. sb3_contrib.RecurrentPPO.load or stable_baselines3.PPO.load)."
+            )
+        if not force_reset:
+            warnings.warn(
+                "MemoPPO does not save the ongoing trials' memory (it is rebuilt from the trial history, which is not "
+                "saved either): with force_reset=False the envs' ongoing episodes continue as new trials, with an "
+                "empty memory. Use force_reset=True (the default) to start them afresh.",
+                stacklevel=2,
+            )
+        model = super().load(path, env, device, custom_objects, print_system_info, force_reset, **kwargs)
+        # Whatever env it continues with, its trials restart: the memory of an ongoing trial was not saved.
+        model._last_episode_starts = np.ones((model.n_envs,), dtype=bool)
+        return model
+
     def _excluded_save_params(self) -> list[str]:
         return [*super()._excluded_save_params(), "trial_history", "_window_stash"]
 
