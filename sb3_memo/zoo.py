@@ -35,7 +35,13 @@ MEMO_ALGOS: dict[str, tuple[str, ...]] = {
     "memo_fct": ("fct",),
     "memo_rmt": ("rmt",),
 }
-COMMANDS = ("train", "enjoy")
+# Subcommand -> the rl-zoo3 module it runs (the scripts without a function run as __main__).
+COMMANDS: dict[str, str] = {
+    "train": "rl_zoo3.train",
+    "enjoy": "rl_zoo3.enjoy",
+    "record_video": "rl_zoo3.record_video",
+    "load_from_hub": "rl_zoo3.load_from_hub",
+}
 
 NET_ARCHS = {"tiny": dict(pi=[64], vf=[64]), "small": dict(pi=[64, 64], vf=[64, 64])}
 ACTIVATIONS = {"tanh": nn.Tanh, "relu": nn.ReLU}
@@ -164,13 +170,31 @@ def _with_default_config(argv: list[str]) -> list[str]:
     return argv
 
 
+def usage() -> str:
+    """The help text of ``python -m sb3_memo.zoo``: the subcommands and the zoo module each runs."""
+    lines = ["usage: python -m sb3_memo.zoo [COMMAND] ARGS", "", "rl-zoo3 with memo_ppo, memo_fct and memo_rmt.", ""]
+    lines += ["commands (default: train):"]
+    lines += [f"  {name:<14} {module} (its own --help lists its options)" for name, module in COMMANDS.items()]
+    return "\n".join(lines)
+
+
 def main(argv: Sequence[str] | None = None) -> None:
     """
-    ``python -m sb3_memo.zoo [train|enjoy] ARGS``: rl-zoo3's ``train`` (the default) or ``enjoy`` with our algorithms.
+    ``python -m sb3_memo.zoo [COMMAND] ARGS``: an rl-zoo3 command (``train`` by default) with our algorithms.
+
+    The commands are ``train``, ``enjoy``, ``record_video`` and ``load_from_hub``. ``train``
+    gets the bundled config of a memo algo unless one is given. An unknown command is an error listing them.
 
     :param argv: Arguments (default: ``sys.argv[1:]``); the zoo's parsers read them from ``sys.argv``.
     """
+    import runpy
+
     args = list(sys.argv[1:] if argv is None else argv)
+    if args and args[0] in ("-h", "--help"):
+        print(usage())
+        return
+    if args and not args[0].startswith("-") and args[0] not in COMMANDS:
+        raise SystemExit(f"python -m sb3_memo.zoo: unknown command {args[0]!r}\n\n{usage()}")
     command = args.pop(0) if args and args[0] in COMMANDS else "train"
     register_zoo()
     if command == "train":
@@ -180,10 +204,13 @@ def main(argv: Sequence[str] | None = None) -> None:
         from rl_zoo3.train import train
 
         train()
-    else:
+    elif command == "enjoy":
         from rl_zoo3.enjoy import enjoy  # imports the hub loader, which needs `requests`
 
         enjoy()
+    else:
+        # These are scripts: run them as __main__, after register_zoo() filled the registries their parsers read.
+        runpy.run_module(COMMANDS[command], run_name="__main__", alter_sys=True)
 
 
 if __name__ == "__main__":

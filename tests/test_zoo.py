@@ -163,3 +163,26 @@ def test_sampler_fixes_the_variant_of_memo_fct_and_memo_rmt():
             config = MemoConfig(**sample(trial, 0, 2, {})["policy_kwargs"]["memory_kwargs"])
             assert config.variant in variants
             study.tell(trial, 0.0)
+
+
+def test_unknown_subcommand_lists_the_commands(capsys):
+    from sb3_memo import zoo
+
+    with pytest.raises(SystemExit) as error:
+        zoo.main(["recordvideo", "--algo", "memo_ppo"])
+    assert "unknown command 'recordvideo'" in str(error.value)
+    for command in ("train", "enjoy", "record_video", "load_from_hub"):
+        assert command in str(error.value)
+    zoo.main(["--help"])
+    assert "record_video" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize("command", ["record_video", "load_from_hub"])
+def test_zoo_scripts_accept_the_memo_algos(command, capsys, monkeypatch):
+    from sb3_memo import zoo
+
+    monkeypatch.setattr(sys, "argv", ["zoo"])
+    with pytest.raises(SystemExit) as exit_:
+        zoo.main([command, "--help"])
+    assert exit_.value.code == 0
+    assert "memo_ppo" in capsys.readouterr().out  # the --algo choices include our algos

@@ -90,9 +90,9 @@ sb3_memo/TMaze50-v0: &tmaze
   gamma: 0.99
   n_epochs: 10
   ent_coef: 0.01
-  learning_rate: !!float 3e-4
+  learning_rate: !!float 1e-3
   clip_range: 0.2
-  train_prefix: grad
+  train_prefix: window
   policy_kwargs: "dict(ortho_init=False, activation_fn=nn.ReLU, net_arch=dict(pi=[64], vf=[64]),
                        memory_kwargs=dict(variant='memo', d_model=64, n_layers=1, n_heads=4, d_ff=128, l_seg=16, l_sum=2))"
 
