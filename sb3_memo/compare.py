@@ -79,6 +79,7 @@ class RunSpec:
     hyperparams: dict[str, Any]
     out_dir: str
     threads: int
+    command: str = ""
 
     @property
     def key(self) -> str:
@@ -213,6 +214,7 @@ def plan_runs(args: argparse.Namespace) -> list[RunSpec]:
             hyperparams=dict(args.params or {}),
             out_dir=str(args.out),
             threads=threads,
+            command=getattr(args, "command_line", ""),
         )
         for seed in range(args.seeds)
         for algo in args.algos
@@ -245,8 +247,9 @@ def evaluate(model: Any, env: Any, n_episodes: int, trial: bool = False) -> dict
     :param env: The eval VecEnv (reseeded with ``EVAL_SEED`` first, so every evaluation meets the same tasks).
     :param n_episodes: Episodes (trials) to run.
     :param trial: ``env`` is a trial env (:class:`~sb3_memo.common.wrappers.TrialWrapper`): per-trial metrics.
-    :return: ``return_mean``, ``return_std``, ``success`` and ``spl`` (``None`` where the env reports none), and
-        for trial envs ``icl``: per metric, its mean by episode index within the trial.
+    :return: ``return_mean``, ``return_std``, ``success`` and ``spl`` (``None`` where the env reports none),
+        ``episode_returns`` and ``episode_lengths``, and for trial envs ``icl``: per metric, its mean by episode
+        index within the trial.
     """
     from stable_baselines3.common.evaluation import evaluate_policy
 
@@ -262,10 +265,11 @@ def evaluate(model: Any, env: Any, n_episodes: int, trial: bool = False) -> dict
             successes.append(float(info["success"]))
 
     env.seed(EVAL_SEED)
-    returns, _ = evaluate_policy(
+    returns, lengths = evaluate_policy(
         model, env, n_eval_episodes=n_episodes, deterministic=True, return_episode_rewards=True, callback=collect, warn=False
     )
     result: dict[str, Any] = {"return_mean": float(np.mean(returns)), "return_std": float(np.std(returns))}
+    result["episode_returns"], result["episode_lengths"] = [float(r) for r in returns], [int(n) for n in lengths]
     result["success"], result["spl"] = _mean(successes), None
     if trial:
         # A trial's success (SPL) is the mean over its finished episodes (TrialWrapper does not report the one cut off
@@ -314,8 +318,14 @@ def stream_window(model: Any, window: int) -> Iterator[None]:
             core.config = config
 
 
-def make_eval_callback(spec: RunSpec, eval_env: Any, trial: bool) -> Any:
-    """The SB3 callback of a run: periodic evaluation, time accounting and progress messages."""
+def make_eval_callback(spec: RunSpec, eval_env: Any, trial: bool, log_path: str | None = None) -> Any:
+    """
+    The SB3 callback of a run: periodic evaluation, time accounting and progress messages.
+
+    With ``log_path``, every evaluation also rewrites ``<log_path>/evaluations.npz`` in the format of SB3's
+    ``EvalCallback`` (``timesteps``, ``results`` and ``ep_lengths``, one row per evaluation), which rl-zoo3's
+    plotting scripts read.
+    """
     from stable_baselines3.common.callbacks import BaseCallback
     from stable_baselines3.common.vec_env import sync_envs_normalization
 
@@ -323,6 +333,7 @@ def make_eval_callback(spec: RunSpec, eval_env: Any, trial: bool) -> Any:
         def __init__(self) -> None:
             super().__init__()
             self.evaluations: list[dict[str, Any]] = []
+            self.npz: dict[str, list] = {"timesteps": [], "results": [], "ep_lengths": []}
             self.eval_seconds = 0.0
             self.every = spec.timesteps / spec.n_evals
             self._next = 1
@@ -333,6 +344,11 @@ def make_eval_callback(spec: RunSpec, eval_env: Any, trial: bool) -> Any:
             start = time.perf_counter()
             sync_envs_normalization(self.model.get_env(), eval_env)
             result = {"env_steps": int(self.model.num_timesteps), **evaluate(self.model, eval_env, spec.eval_episodes, trial)}
+            self.npz["timesteps"].append(result["env_steps"])
+            self.npz["results"].append(result.pop("episode_returns"))
+            self.npz["ep_lengths"].append(result.pop("episode_lengths"))
+            if log_path is not None:
+                np.savez(Path(log_path) / "evaluations.npz", **{k: np.array(v) for k, v in self.npz.items()})
             self.evaluations.append(result)
             self.eval_seconds += time.perf_counter() - start
             _report("eval", spec.key, result["env_steps"], result["return_mean"], result["success"])
@@ -434,13 +450,15 @@ def _train_and_evaluate(spec: RunSpec) -> dict[str, Any]:
 
     Path(manager.save_path).mkdir(parents=True, exist_ok=True)
     model.set_logger(configure(manager.save_path, ["csv"]))
+    if spec.command:  # rl-zoo3 wrote this worker's spawn line; the user ran the compare command
+        (Path(manager.params_path) / "command.txt").write_text(spec.command + "\n")
     eval_kwargs = dict(manager.env_kwargs)
     if spec.eval_trial_steps is not None:
         eval_kwargs["trial_steps"] = spec.eval_trial_steps
     manager.eval_env_kwargs = eval_kwargs
     eval_env = manager.create_envs(spec.n_eval_envs, eval_env=True)
     trial = eval_env.env_is_wrapped(TrialWrapper)[0]
-    callback = make_eval_callback(spec, eval_env, trial)
+    callback = make_eval_callback(spec, eval_env, trial, log_path=manager.save_path)
     manager.callbacks.append(callback)
 
     learn_start = time.perf_counter()
@@ -455,6 +473,7 @@ def _train_and_evaluate(spec: RunSpec) -> dict[str, Any]:
         try:
             with stream_window(model, window):
                 entry.update(evaluate(model, eval_env, spec.eval_episodes, trial))
+                del entry["episode_returns"], entry["episode_lengths"]
         except ValueError as error:  # e.g. a window <= l_seg, or the rmt variant
             entry["error"] = str(error)
         streaming.append(entry)

@@ -6,6 +6,7 @@ import csv
 import json
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from sb3_memo import cli, compare
@@ -59,6 +60,12 @@ def test_quick_compare_writes_json_csv_and_figures(conf_dir, tmp_path, capsys):
         assert all(e["success"] == e["return_mean"] for e in run["evaluations"])  # T-Maze: return is success
         assert run["env_steps_per_s"] > 0 and run["peak_rss_mb"] > 50 and run["wall_s"] > run["train_s"] > 0
         assert (Path(run["run_dir"]) / "sb3_memo-TMaze50-v0.zip").is_file()  # the zoo's layout
+        # What rl-zoo3's plotting scripts read: EvalCallback's evaluations.npz, one row per evaluation.
+        npz = np.load(Path(run["run_dir"]) / "evaluations.npz")
+        assert list(npz["timesteps"]) == [64, 128, 192, 256] and npz["results"].shape == npz["ep_lengths"].shape == (4, 4)
+        np.testing.assert_allclose(npz["results"].mean(axis=1), [e["return_mean"] for e in run["evaluations"]])
+        command = (Path(run["run_dir"]) / "sb3_memo-TMaze50-v0" / "command.txt").read_text()
+        assert command.startswith("sb3-memo compare --env sb3_memo/TMaze50-v0")  # not the worker's spawn line
         summary = results["summary"][algo]
         assert summary["done"] == 1 and summary["final"]["n"] == 1
         assert [c["env_steps"] for c in summary["checkpoints"]] == [64, 128, 192]
