@@ -49,6 +49,7 @@ from sb3_memo.zoo import CONFIG_DIR
 CHECKPOINTS = (0.25, 0.5, 0.75)  # fractions of the budget reported beside the final evaluation
 EVAL_SEED = 10_000  # eval envs are reseeded with this before every evaluation: every run meets the same tasks
 QUICK_FRACTION = 0.1  # --quick trains for this share of the config's n_timesteps (unless --timesteps is given)
+SMOKE_STEPS = 4096  # --smoke: enough env-steps to see every part of a setup run, nothing learnt
 # Default "solved" levels for env-steps-to-threshold (--threshold overrides; envs not listed get none):
 DEFAULT_THRESHOLDS: dict[str, float] = {
     "CartPoleNoVel-v1": 475.0,  # CartPole-v1's reward threshold
@@ -192,7 +193,9 @@ def plan_runs(args: argparse.Namespace) -> list[RunSpec]:
         timesteps = args.timesteps
     else:
         timesteps = max(budgets.values())
-        if args.quick:
+        if getattr(args, "smoke", False):
+            timesteps = SMOKE_STEPS
+        elif args.quick:
             timesteps = max(int(timesteps * QUICK_FRACTION), 1)
     if timesteps < 1:
         raise CompareError(f"no budget: give --timesteps (the config entries for {args.env!r} have no n_timesteps)")
@@ -827,6 +830,28 @@ def machine_info(jobs: int, threads: int) -> dict[str, Any]:
 
 
 # ------------------------------------------------------------------ CLI
+def finished_runs(out: Path, meta: dict[str, Any]) -> list[dict[str, Any]]:
+    """
+    The finished runs of an earlier comparison in ``out`` that this one would repeat exactly.
+
+    A run is kept when the earlier comparison had the same env, budget, evaluation settings and ``--params``,
+    and the run's status is ``done``; runs that failed or were interrupted are run again.
+
+    :param out: The output folder of the earlier comparison.
+    :param meta: This comparison's metadata (see ``results.json``).
+    :return: The kept run records.
+    """
+    path = out / "results.json"
+    if not path.is_file():
+        return []
+    earlier = json.loads(path.read_text())
+    same = ("env", "timesteps", "params", "n_evals", "eval_episodes", "eval_trial_steps", "stream_windows")
+    if any(earlier.get(key) != meta.get(key) for key in same):
+        return []
+    wanted = {(algo, seed) for algo in meta["algos"] for seed in range(meta["seeds"])}
+    return [r for r in earlier.get("runs", []) if r.get("status") == "done" and (r["algo"], r["seed"]) in wanted]
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """
     The options of ``sb3-memo compare``.
@@ -843,6 +868,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--timesteps", type=int, default=None, help="env-steps per run (default: the config's n_timesteps)")
     parser.add_argument(
         "--quick", action="store_true", help=f"a short run: {QUICK_FRACTION:.0%}% of the config budget, 4 evaluations"
+    )
+    parser.add_argument("--smoke", action="store_true", help=f"try a setup: {SMOKE_STEPS} env-steps per run, 2 evaluations")
+    parser.add_argument(
+        "--resume",
+        action="store_true",
+        help="with --out of an earlier compare: keep its finished runs (same env, budget and --params) and run the rest",
     )
     parser.add_argument("--jobs", type=int, default=2, help="runs in parallel, one process each (default 2)")
     parser.add_argument("--threads", type=int, default=None, help="torch threads per run (default: cores / jobs)")
@@ -873,7 +904,10 @@ def main(args: argparse.Namespace) -> int:
 
     console = Console() if sys.stdout.isatty() else Console(width=160)
     if args.n_evals is None:
-        args.n_evals = 4 if args.quick else 8
+        args.n_evals = 2 if getattr(args, "smoke", False) else 4 if args.quick else 8
+    if getattr(args, "resume", False) and args.out is None:
+        print("sb3-memo compare: error: --resume needs --out, the folder of the comparison to resume", file=sys.stderr)
+        return 2
     if args.out is None:
         stamp = dt.datetime.now().strftime("%Y%m%d-%H%M%S")
         args.out = str(Path("runs") / "compare" / f"{EnvironmentName(args.env)}-{stamp}")
@@ -892,6 +926,7 @@ def main(args: argparse.Namespace) -> int:
         "algos": list(args.algos),
         "seeds": args.seeds,
         "timesteps": specs[0].timesteps,
+        "params": {k: repr(v) for k, v in (args.params or {}).items()},
         "quick": args.quick,
         "n_evals": args.n_evals,
         "eval_episodes": args.eval_episodes,
@@ -913,7 +948,17 @@ def main(args: argparse.Namespace) -> int:
         meta["duration_s"] = time.perf_counter() - started
         write_outputs(out, meta, runs, summarize(runs, args.algos, specs[0].timesteps, threshold))
 
-    runs, interrupted = run_all(specs, jobs, save, console)
+    kept = finished_runs(out, meta) if getattr(args, "resume", False) else []
+    if kept:
+        console.print(f"resuming: {len(kept)} finished run(s) kept from {out / 'results.json'}")
+    todo = [spec for spec in specs if (spec.algo, spec.seed) not in {(r["algo"], r["seed"]) for r in kept}]
+    order = {(spec.algo, spec.seed): k for k, spec in enumerate(specs)}
+
+    def merged(new_runs: list[dict[str, Any]]) -> list[dict[str, Any]]:
+        return sorted([*kept, *new_runs], key=lambda r: order[(r["algo"], r["seed"])])
+
+    runs, interrupted = run_all(todo, jobs, lambda new_runs: save(merged(new_runs)), console) if todo else ([], False)
+    runs = merged(runs)
     meta["interrupted"] = interrupted
     save(runs)
     summary = summarize(runs, args.algos, specs[0].timesteps, threshold)

@@ -153,3 +153,32 @@ def test_missing_bundled_entry_names_the_bundled_file(capsys):
     assert run_compare("--env", "CartPole-v1", "--algos", "memo_ppo") == 2
     err = capsys.readouterr().err
     assert f"{compare.CONFIG_DIR / 'memo_ppo.yml'} has no entry 'CartPole-v1'" in err
+
+
+def test_resume_keeps_finished_runs_and_runs_the_rest(conf_dir, tmp_path):
+    out = tmp_path / "out"
+    common = ("--env", "sb3_memo/TMaze50-v0", "--algos", "memo_ppo", "--timesteps", "128", "--n-evals", "1")
+    common += ("--eval-episodes", "2", "--conf-dir", str(conf_dir), "--out", str(out))
+    assert run_compare(*common, "--seeds", "1") == 0
+    first = json.loads((out / "results.json").read_text())["runs"][0]
+    assert run_compare(*common, "--seeds", "2", "--resume") == 0
+    runs = json.loads((out / "results.json").read_text())["runs"]
+    assert [(r["algo"], r["seed"], r["status"]) for r in runs] == [("memo_ppo", 0, "done"), ("memo_ppo", 1, "done")]
+    assert runs[0] == first  # kept as it was, not run again
+    # Another budget is another comparison: nothing is kept.
+    assert compare.finished_runs(out, {**json.loads((out / "results.json").read_text()), "timesteps": 256}) == []
+
+
+def test_smoke_is_a_few_thousand_steps(conf_dir, tmp_path):
+    import argparse
+
+    parser = argparse.ArgumentParser()
+    compare.add_arguments(parser)
+    args = parser.parse_args(["--env", "sb3_memo/TMaze50-v0", "--algos", "memo_ppo", "--smoke", "--conf-dir", str(conf_dir)])
+    args.n_evals, args.out = 2, str(tmp_path)
+    assert {spec.timesteps for spec in compare.plan_runs(args)} == {compare.SMOKE_STEPS}
+
+
+def test_resume_needs_out(capsys):
+    assert run_compare("--env", "sb3_memo/TMaze50-v0", "--resume") == 2
+    assert "--resume needs --out" in capsys.readouterr().err
