@@ -185,14 +185,17 @@ def test_refresh_rebuilds_the_acting_state(variant):
     acting = model._last_lstm_states.pi.select(ongoing)
     for name in ("seg_len", "mem_len", "n_segments", "trial_step"):
         assert th.equal(getattr(acting, name), getattr(rebuilt.pi, name)), name
-    # Both states give the same next actions and values.
-    obs = obs_as_tensor(model._last_obs, model.device)
-    obs = obs[ongoing]
-    no_reset = th.zeros(len(ongoing), dtype=th.bool)
+    assert_states_act_alike(model, ongoing, model._last_lstm_states.select(ongoing), rebuilt)
+
+
+def assert_states_act_alike(model: MemoPPO, envs: list[int], a, b) -> None:
+    """Two states of the given envs give the same next values and log-probabilities on the model's next observation."""
+    obs = obs_as_tensor(model._last_obs, model.device)[envs]
+    no_reset = th.zeros(len(envs), dtype=th.bool)
     model.policy.set_training_mode(False)
     with th.no_grad():
-        _, v_a, lp_a, _ = model.policy.forward(obs, model._last_lstm_states.select(ongoing), no_reset, deterministic=True)
-        _, v_b, lp_b, _ = model.policy.forward(obs, rebuilt, no_reset, deterministic=True)
+        _, v_a, lp_a, _ = model.policy.forward(obs, a, no_reset, deterministic=True)
+        _, v_b, lp_b, _ = model.policy.forward(obs, b, no_reset, deterministic=True)
     th.testing.assert_close(v_a, v_b, atol=TOL, rtol=0)
     th.testing.assert_close(lp_a, lp_b, atol=TOL, rtol=0)
 

@@ -15,7 +15,7 @@ import pytest
 import torch as th
 from gymnasium import spaces
 from stable_baselines3.common.vec_env import DummyVecEnv
-from test_memo_ppo_equivalence import TOL, RaggedEnv
+from test_memo_ppo_equivalence import TOL, RaggedEnv, assert_states_act_alike
 
 from sb3_memo import MemoPPO
 
@@ -170,12 +170,4 @@ def test_refresh_builds_the_window_states_the_update_would_rebuild(window):
         assert th.equal(getattr(chosen, name), getattr(rebuilt.pi, name)), name
     # The acting state continued from the window states equals the acting state rebuilt in one pass.
     ongoing = [e for e in range(model.n_envs) if not model._last_episode_starts[e]]
-    one_pass = model.rebuild_state(ongoing)
-    obs = th.as_tensor(model._last_obs[ongoing])
-    no_reset = th.zeros(len(ongoing), dtype=th.bool)
-    model.policy.set_training_mode(False)
-    with th.no_grad():
-        _, v_a, lp_a, _ = model.policy.forward(obs, model._last_lstm_states.select(ongoing), no_reset, deterministic=True)
-        _, v_b, lp_b, _ = model.policy.forward(obs, one_pass, no_reset, deterministic=True)
-    th.testing.assert_close(v_a, v_b, atol=TOL, rtol=0)
-    th.testing.assert_close(lp_a, lp_b, atol=TOL, rtol=0)
+    assert_states_act_alike(model, ongoing, model._last_lstm_states.select(ongoing), model.rebuild_state(ongoing))
