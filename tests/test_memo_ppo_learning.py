@@ -113,12 +113,13 @@ def _train_and_evaluate_cartpole_no_vel(tmp_path) -> None:
         learning_rate=LinearSchedule(5e-4, 0.0, 1.0),
         clip_range=LinearSchedule(0.2, 0.0, 1.0),
         train_prefix="no_grad",
+        old_policy="behaviour",  # the entry as measured: segment randomisation, a length per minibatch
         seed=0,
         policy_kwargs=dict(
             ortho_init=False,
             shared_memory=False,
             net_arch=dict(pi=[64], vf=[64]),
-            memory_kwargs=dict(d_model=64, n_layers=1, n_heads=4, d_ff=128, l_seg=16, l_sum=2),
+            memory_kwargs=dict(d_model=64, n_layers=1, n_heads=4, d_ff=128, l_seg=16, l_sum=2, seg_jitter=0.2),
         ),
     )
     evaluation = EvalCallback(

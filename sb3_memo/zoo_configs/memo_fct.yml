@@ -24,8 +24,9 @@ CartPoleNoVel-v1:
   learning_rate: lin_5e-4
   clip_range: lin_0.2
   train_prefix: no_grad
+  old_policy: behaviour
   policy_kwargs: "dict(ortho_init=False, shared_memory=False, net_arch=dict(pi=[64], vf=[64]),
-                       memory_kwargs=dict(variant='fct', d_model=64, n_layers=1, n_heads=4, d_ff=128, l_seg=16, l_sum=2))"
+                       memory_kwargs=dict(variant='fct', d_model=64, n_layers=1, n_heads=4, d_ff=128, l_seg=16, l_sum=2, seg_jitter=0.2))"
 
 # As memo_ppo.yml's PendulumNoVel-v1 entry, with variant 'fct'. Not tuned yet.
 PendulumNoVel-v1:

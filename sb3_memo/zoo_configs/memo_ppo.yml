@@ -11,7 +11,8 @@
 # Memory keys (policy_kwargs.memory_kwargs, see sb3_memo.memory.MemoConfig): variant, d_model, n_layers, n_heads,
 # d_ff, l_seg (a summary every l_seg steps), l_sum (summary tokens), seg_jitter, dropout, stream_window (streaming
 # KV budget, in training and acting), tbptt_segments (the AC-TBTT baseline), direct_kv (ablation). MemoPPO's own
-# keys go at the top level: train_prefix ("state" | "grad" | "no_grad"), prefix_grad_segments, max_history.
+# keys go at the top level: train_prefix ("window", the default | "grad" | "no_grad" | "state"), prefix_grad_segments,
+# old_policy, max_history.
 #
 # "Not tuned yet" means: nobody has run a search or a full-budget training of this entry on this machine. Step
 # budgets marked "estimate" are guesses from the task's size. "Speed here" is env-steps/s of training measured with
@@ -34,6 +35,9 @@ default:
 # Rewards are not normalised: with the zoo's default VecNormalize (rewards too) two seeds peaked at 385 and 351.
 # `sb3-memo compare` (3 seeds, 100k, 2026-12-14): final 412 +- 123 (238, 498, 500), 475 reached at 83k steps;
 # 618 +- 43 s per run (166 env-steps/s, 2 runs sharing the 2 cores).
+# Since 2026-12-16 MemoPPO's defaults are train_prefix "window", no segment randomisation and old_policy "update";
+# this entry keeps the settings it was measured with: seg_jitter 0.2 and old_policy "behaviour" (the new
+# defaults, measured beside the previous ones: docs/guide/learning.md, level within the noise here).
 CartPoleNoVel-v1:
   normalize: "{'norm_obs': True, 'norm_reward': False}"
   n_envs: 8
@@ -48,8 +52,9 @@ CartPoleNoVel-v1:
   learning_rate: lin_5e-4
   clip_range: lin_0.2
   train_prefix: no_grad
+  old_policy: behaviour
   policy_kwargs: "dict(ortho_init=False, shared_memory=False, net_arch=dict(pi=[64], vf=[64]),
-                       memory_kwargs=dict(variant='memo', d_model=64, n_layers=1, n_heads=4, d_ff=128, l_seg=16, l_sum=2))"
+                       memory_kwargs=dict(variant='memo', d_model=64, n_layers=1, n_heads=4, d_ff=128, l_seg=16, l_sum=2, seg_jitter=0.2))"
 
 # Not tuned yet; starting point: the zoo's tuned ppo_lstm entry (PPO settings, gSDE). One shared memory trunk
 # (shared_memory=False would give the critic its own core, as enable_critic_lstm does, at twice the parameters).
@@ -74,12 +79,10 @@ PendulumNoVel-v1:
   policy_kwargs: "dict(ortho_init=False, activation_fn=nn.ReLU, net_arch=dict(pi=[64], vf=[64]),
                        memory_kwargs=dict(variant='memo', d_model=64, n_layers=1, n_heads=4, d_ff=128, l_seg=32, l_sum=4))"
 
-# Passive T-Maze, corridor 50. Not tuned yet; PPO settings as ppo_lstm.yml's TMaze50 entry. train_prefix "grad"
-# (the paper's recipe): the loss at the junction reaches the summary written from the clue at step 0 through every
-# summary in between, whatever rollout the clue was in. l_seg 16, l_sum 2: 3 summaries before the junction.
-# Not searched; one scouting run (seed 0, SB3's default Tanh) reached eval return 1.0 at 26k steps (22 s). The
-# 5e5 budget is for RecurrentPPO, which had not learned by 80k steps (eval 0.52); --quick trains 50k.
-# `sb3-memo compare --quick` (3 seeds, 50k, ReLU as below): 1.0 in all 3 seeds from 25k on; 51 s per run.
+# Passive T-Maze, corridor 50. PPO settings as ppo_lstm.yml's TMaze50 entry; MemoPPO's default recipe
+# (train_prefix "window", no segment randomisation) and learning rate 1e-3, as TMaze200 below (chosen there; see
+# docs/guide/learning.md). l_seg 16, l_sum 2: 3 summaries before the junction. The 5e5 budget is for RecurrentPPO;
+# --quick trains 50k. README_JOB
 sb3_memo/TMaze50-v0: &tmaze
   n_envs: 8
   n_timesteps: !!float 5e5
@@ -96,10 +99,11 @@ sb3_memo/TMaze50-v0: &tmaze
   policy_kwargs: "dict(ortho_init=False, activation_fn=nn.ReLU, net_arch=dict(pi=[64], vf=[64]),
                        memory_kwargs=dict(variant='memo', d_model=64, n_layers=1, n_heads=4, d_ff=128, l_seg=16, l_sum=2))"
 
-# Corridor 200. Not tuned; as TMaze50 with n_steps = batch_size = 512, l_seg 32, l_sum 4 (6 summaries,
-# 24 memory tokens before the junction). Measured with `sb3-memo compare` (3 seeds, 5e5 steps, 2026-12-14): one
-# seed solved it (eval 1.0 from 375k on, with one dip), two stayed at chance; 304-456 s per run (1130-1700
-# env-steps/s, 2 runs sharing the 2 cores).
+# Corridor 200. As TMaze50 with n_steps = batch_size = 512, l_seg 32, l_sum 4 (6 summaries, 24 memory tokens
+# before the junction). `sb3-memo compare --env sb3_memo/TMaze200-v0 --algos memo_ppo --seeds 3` (5e5 steps,
+# 2026-12-16, 313-370 s per run with 2-5 runs sharing the 2 cores): eval 1.0 reached by all 3 seeds (at 125k,
+# 125k, 250k) and held; final evals 0.55, 1.0, 1.0 (seed 0 dipped at the very end). With the previous learning
+# rate, 3e-4, one seed of three learned (at 500k), with either recipe.
 sb3_memo/TMaze200-v0:
   <<: *tmaze
   n_timesteps: !!float 5e5
@@ -108,9 +112,8 @@ sb3_memo/TMaze200-v0:
   policy_kwargs: "dict(ortho_init=False, activation_fn=nn.ReLU, net_arch=dict(pi=[64], vf=[64]),
                        memory_kwargs=dict(variant='memo', d_model=64, n_layers=1, n_heads=4, d_ff=128, l_seg=32, l_sum=4))"
 
-# Corridor 1000. Not tuned yet; n_steps = batch_size = 2048, 4 envs, l_seg 64, l_sum 4 (15 summaries, 60 memory
-# tokens at the junction, against 1000 for the full-context transformer). Budget 2e6 steps (estimate);
-# speed here: 776 env-steps/s, so ~45 min (estimate).
+# Corridor 1000. n_steps = batch_size = 2048, 4 envs, l_seg 64, l_sum 4 (15 summaries, 60 memory tokens at the
+# junction, against 1000 for the full-context transformer). Budget 2e6 steps. TMAZE1000
 sb3_memo/TMaze1000-v0:
   <<: *tmaze
   n_envs: 4
