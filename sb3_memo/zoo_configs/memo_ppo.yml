@@ -79,10 +79,11 @@ PendulumNoVel-v1:
   policy_kwargs: "dict(ortho_init=False, activation_fn=nn.ReLU, net_arch=dict(pi=[64], vf=[64]),
                        memory_kwargs=dict(variant='memo', d_model=64, n_layers=1, n_heads=4, d_ff=128, l_seg=32, l_sum=4))"
 
-# Passive T-Maze, corridor 50. PPO settings as ppo_lstm.yml's TMaze50 entry; MemoPPO's default recipe
-# (train_prefix "window", no segment randomisation) and learning rate 1e-3, as TMaze200 below (chosen there; see
-# docs/guide/learning.md). l_seg 16, l_sum 2: 3 summaries before the junction. The 5e5 budget is for RecurrentPPO;
-# --quick trains 50k. README_JOB
+# Passive T-Maze, corridor 50. PPO settings as ppo_lstm.yml's TMaze50 entry. It keeps the settings it was measured
+# with (2026-12-14): train_prefix "grad", lr 3e-4, segment randomisation 0.2 with the acting log-probabilities as
+# PPO's old policy. l_seg 16, l_sum 2: 3 summaries before the junction. The 5e5 budget is for RecurrentPPO;
+# --quick trains 50k. README_JOB With TMaze200's settings (lr 1e-3, the default recipe) `--quick` did worse here
+# (2026-12-16): 1.0 at 37.5k in 2 seeds, finals 0.55, 0.55, 1.0: 128-step minibatches hold about 2.5 decisions.
 sb3_memo/TMaze50-v0: &tmaze
   n_envs: 8
   n_timesteps: !!float 5e5
@@ -93,11 +94,12 @@ sb3_memo/TMaze50-v0: &tmaze
   gamma: 0.99
   n_epochs: 10
   ent_coef: 0.01
-  learning_rate: !!float 1e-3
+  learning_rate: !!float 3e-4
   clip_range: 0.2
-  train_prefix: window
+  train_prefix: grad
+  old_policy: behaviour
   policy_kwargs: "dict(ortho_init=False, activation_fn=nn.ReLU, net_arch=dict(pi=[64], vf=[64]),
-                       memory_kwargs=dict(variant='memo', d_model=64, n_layers=1, n_heads=4, d_ff=128, l_seg=16, l_sum=2))"
+                       memory_kwargs=dict(variant='memo', d_model=64, n_layers=1, n_heads=4, d_ff=128, l_seg=16, l_sum=2, seg_jitter=0.2))"
 
 # Corridor 200. As TMaze50 with n_steps = batch_size = 512, l_seg 32, l_sum 4 (6 summaries, 24 memory tokens
 # before the junction). `sb3-memo compare --env sb3_memo/TMaze200-v0 --algos memo_ppo --seeds 3` (5e5 steps,
@@ -106,6 +108,9 @@ sb3_memo/TMaze50-v0: &tmaze
 # rate, 3e-4, one seed of three learned (at 500k), with either recipe.
 sb3_memo/TMaze200-v0:
   <<: *tmaze
+  learning_rate: !!float 1e-3
+  train_prefix: window
+  old_policy: update
   n_timesteps: !!float 5e5
   n_steps: 512
   batch_size: 512
@@ -113,9 +118,14 @@ sb3_memo/TMaze200-v0:
                        memory_kwargs=dict(variant='memo', d_model=64, n_layers=1, n_heads=4, d_ff=128, l_seg=32, l_sum=4))"
 
 # Corridor 1000. n_steps = batch_size = 2048, 4 envs, l_seg 64, l_sum 4 (15 summaries, 60 memory tokens at the
-# junction, against 1000 for the full-context transformer). Budget 2e6 steps. TMAZE1000
+# junction, against 1000 for the full-context transformer). Budget 2e6 steps. `sb3-memo compare --env
+# sb3_memo/TMaze1000-v0 --algos memo_ppo --seeds 1` (2026-12-16, 2527 s, 817 env-steps/s with 2-4 other runs on
+# the 2 cores): seed 0 at chance until 1.5M, eval 1.0 at 1.75M and 2M. Seeds 1 and 2 not run.
 sb3_memo/TMaze1000-v0:
   <<: *tmaze
+  learning_rate: !!float 1e-3
+  train_prefix: window
+  old_policy: update
   n_envs: 4
   n_timesteps: !!float 2e6
   n_steps: 2048

@@ -59,15 +59,19 @@ sb3_memo/TMaze50-v0: &tmaze
   gamma: 0.99
   n_epochs: 10
   ent_coef: 0.01
-  learning_rate: !!float 1e-3
+  learning_rate: !!float 3e-4
   clip_range: 0.2
-  train_prefix: window
+  train_prefix: grad
+  old_policy: behaviour
   policy_kwargs: "dict(ortho_init=False, activation_fn=nn.ReLU, net_arch=dict(pi=[64], vf=[64]),
-                       memory_kwargs=dict(variant='rmt', d_model=64, n_layers=1, n_heads=4, d_ff=128, l_seg=16, l_sum=2))"
+                       memory_kwargs=dict(variant='rmt', d_model=64, n_layers=1, n_heads=4, d_ff=128, l_seg=16, l_sum=2, seg_jitter=0.2))"
 
 # As memo_ppo.yml's sb3_memo/TMaze200-v0 entry, with variant 'rmt'. Not tuned yet.
 sb3_memo/TMaze200-v0:
   <<: *tmaze
+  learning_rate: !!float 1e-3
+  train_prefix: window
+  old_policy: update
   n_timesteps: !!float 5e5
   n_steps: 512
   batch_size: 512
@@ -77,6 +81,9 @@ sb3_memo/TMaze200-v0:
 # As memo_ppo.yml's sb3_memo/TMaze1000-v0 entry, with variant 'rmt'. Not tuned yet.
 sb3_memo/TMaze1000-v0:
   <<: *tmaze
+  learning_rate: !!float 1e-3
+  train_prefix: window
+  old_policy: update
   n_envs: 4
   n_timesteps: !!float 2e6
   n_steps: 2048
