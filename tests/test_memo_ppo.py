@@ -501,3 +501,21 @@ def test_load_without_reset_warns_that_trials_restart(tmp_path):
         loaded = MemoPPO.load(tmp_path / "memo.zip", env=model.get_env(), force_reset=False)
     assert loaded._last_episode_starts.all()
     loaded.learn(32, reset_num_timesteps=False)
+
+
+# ---------------------------------------------------------------------- sb3-contrib's test_lstm.py, defaults kept
+@pytest.mark.parametrize(
+    "policy,env,kwargs,steps",
+    [
+        ("MlpMemoPolicy", "CartPole-v1", dict(), 32),
+        ("MlpMemoPolicy", "Pendulum-v1", dict(sde_sample_freq=4, use_sde=True, clip_range_vf=0.1), 200),
+        ("MlpMemoPolicy", "CartPole-v1", dict(policy_kwargs=dict(shared_memory=False)), 32),
+    ],
+)
+def test_recurrent_ppo_patterns_with_its_default_arguments(policy, env, kwargs, steps):
+    """RecurrentPPO's own test calls, with only the policy name changed: n_steps=16 and every other default."""
+    with pytest.warns(UserWarning, match="whole rollout"):  # RecurrentPPO's default batch_size=128 > 16
+        model = MemoPPO(policy, env, n_steps=16, seed=0, **kwargs)
+    model.learn(total_timesteps=steps)
+    assert model.num_timesteps >= steps
+    assert all(th.isfinite(p).all() for p in model.policy.parameters())
