@@ -202,8 +202,7 @@ class MemoRolloutBuffer(RolloutBuffer):
         self.prefix_grad_segments = 0 if prefix == "no_grad" else prefix_grad_segments
         self.chunk_states: dict[int, MemoStates] = {}
         self.fresh_states = None  # callable n -> MemoStates, set by the algorithm
-        self.window_starts = np.zeros(n_envs, dtype=np.int64)
-        self.window_states: MemoStates | None = None
+        # window_starts and window_states are set by reset(), which the parent's constructor calls
 
     def set_windows(self, starts: np.ndarray, states: MemoStates | None) -> None:
         """

@@ -339,7 +339,7 @@ class MemoActorCriticPolicy(ActorCriticPolicy):
                 f"{'a shared' if self.critic_memory is None else 'a separate critic'} memory: pass state=None."
             )
         for core, part in zip((self.memory, self.critic_memory), (state.pi, state.vf), strict=True):
-            if part is None:
+            if part is None or part.config is core.config:  # made by this core: the common case, per step
                 continue
             layout = ("variant", "d_model", "n_layers", "n_heads", "l_seg", "l_sum", "stream_window")
             differ = [f"{k}={getattr(part.config, k)!r} (model: {getattr(core.config, k)!r})" for k in layout]
