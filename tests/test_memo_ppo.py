@@ -65,35 +65,46 @@ class ObsSpaceEnv(gym.Env):
 
 
 # ---------------------------------------------------------------------- test_lstm.py patterns
+# sb3-contrib's tests/test_lstm.py calls, with only the names changed (MlpLstmPolicy -> MlpMemoPolicy, the LSTM's
+# options -> the memory's): RecurrentPPO's default arguments, so batch_size=128 above n_steps=16 (a warning, then
+# every minibatch is the rollout) and the default memory.
 CRITIC_KWARGS = [
     {},
     dict(share_features_extractor=False, shared_memory=False),
     dict(shared_memory=False),
-    dict(memory_kwargs={**TINY, "dropout": 0.5, "n_layers": 2}),
-    dict(memory_kwargs={**TINY, "variant": "rmt"}),
-    dict(memory_kwargs={**TINY, "variant": "fct"}),
+    dict(shared_memory=False, memory_kwargs=dict(d_model=8, n_heads=2, dropout=0.5, n_layers=2)),
+    dict(memory_kwargs=dict(d_model=8, n_heads=2, dropout=0.5, n_layers=2)),
+    dict(memory_kwargs=dict(variant="rmt")),
+    dict(memory_kwargs=dict(variant="fct")),
 ]
+WHOLE_ROLLOUT = pytest.mark.filterwarnings("ignore:batch_size=128 is larger than a rollout:UserWarning")
 
 
+def learns_finitely(model: MemoPPO, steps: int) -> None:
+    model.learn(total_timesteps=steps)
+    assert model.num_timesteps >= steps
+    assert all(th.isfinite(p).all() for p in model.policy.parameters())
+
+
+@WHOLE_ROLLOUT
 @pytest.mark.parametrize("policy_kwargs", CRITIC_KWARGS)
 def test_cnn(policy_kwargs):
     model = MemoPPO(
-        "CnnPolicy",
+        "CnnMemoPolicy",
         FakeImageEnv(screen_height=40, screen_width=40, n_channels=3),
         n_steps=16,
-        batch_size=16,
         seed=0,
-        policy_kwargs={**tiny_kwargs(), **policy_kwargs, "features_extractor_kwargs": dict(features_dim=32)},
+        policy_kwargs=dict(**policy_kwargs, features_extractor_kwargs=dict(features_dim=32)),
+        n_epochs=2,
     )
-    model.learn(total_timesteps=32)
+    learns_finitely(model, 32)
 
 
+@WHOLE_ROLLOUT
 @pytest.mark.parametrize("policy_kwargs", CRITIC_KWARGS)
 def test_policy_kwargs(policy_kwargs):
-    model = MemoPPO(
-        "MlpPolicy", "CartPole-v1", n_steps=16, batch_size=16, seed=0, policy_kwargs={**tiny_kwargs(), **policy_kwargs}
-    )
-    model.learn(total_timesteps=32)
+    model = MemoPPO("MlpMemoPolicy", "CartPole-v1", n_steps=16, seed=0, policy_kwargs=policy_kwargs)
+    learns_finitely(model, 32)
 
 
 def test_check():
@@ -101,33 +112,23 @@ def test_check():
         MemoPPO("MlpPolicy", "CartPole-v1", policy_kwargs=dict(share_features_extractor=False, shared_memory=True))
 
 
+@WHOLE_ROLLOUT
 @pytest.mark.parametrize("env", ["Pendulum-v1", "CartPole-v1"])
 def test_run(env):
-    MemoPPO("MemoPolicy", env, n_steps=16, batch_size=16, seed=0, policy_kwargs=tiny_kwargs()).learn(total_timesteps=32)
+    learns_finitely(MemoPPO("MlpMemoPolicy", env, n_steps=16, seed=0), 32)
 
 
+@WHOLE_ROLLOUT
 def test_run_sde():
-    model = MemoPPO(
-        "MlpMemoPolicy",
-        "Pendulum-v1",
-        n_steps=16,
-        batch_size=16,
-        seed=0,
-        sde_sample_freq=4,
-        use_sde=True,
-        clip_range_vf=0.1,
-        policy_kwargs=tiny_kwargs(),
-    )
-    model.learn(total_timesteps=64)
+    model = MemoPPO("MlpMemoPolicy", "Pendulum-v1", n_steps=16, seed=0, sde_sample_freq=4, use_sde=True, clip_range_vf=0.1)
+    learns_finitely(model, 200)
 
 
-@pytest.mark.parametrize("policy_kwargs", [{}, dict(shared_memory=False)])
+@WHOLE_ROLLOUT
+@pytest.mark.parametrize("policy_kwargs", [{}, dict(shared_memory=False), CRITIC_KWARGS[3]])
 def test_dict_obs(policy_kwargs):
     env = make_vec_env("CartPole-v1", n_envs=1, wrapper_class=ToDictWrapper)
-    model = MemoPPO(
-        "MultiInputPolicy", env, n_steps=32, batch_size=32, seed=0, policy_kwargs={**tiny_kwargs(), **policy_kwargs}
-    )
-    model.learn(total_timesteps=64)
+    model = MemoPPO("MultiInputMemoPolicy", env, n_steps=32, policy_kwargs=policy_kwargs).learn(64)
     rewards, lengths = evaluate_policy(model, env, n_eval_episodes=3, warn=False, return_episode_rewards=True)
     assert len(rewards) == 3 and rewards == [float(n) for n in lengths]  # CartPole pays 1 per step
 
@@ -501,21 +502,3 @@ def test_load_without_reset_warns_that_trials_restart(tmp_path):
         loaded = MemoPPO.load(tmp_path / "memo.zip", env=model.get_env(), force_reset=False)
     assert loaded._last_episode_starts.all()
     loaded.learn(32, reset_num_timesteps=False)
-
-
-# ---------------------------------------------------------------------- sb3-contrib's test_lstm.py, defaults kept
-@pytest.mark.parametrize(
-    "policy,env,kwargs,steps",
-    [
-        ("MlpMemoPolicy", "CartPole-v1", dict(), 32),
-        ("MlpMemoPolicy", "Pendulum-v1", dict(sde_sample_freq=4, use_sde=True, clip_range_vf=0.1), 200),
-        ("MlpMemoPolicy", "CartPole-v1", dict(policy_kwargs=dict(shared_memory=False)), 32),
-    ],
-)
-def test_recurrent_ppo_patterns_with_its_default_arguments(policy, env, kwargs, steps):
-    """RecurrentPPO's own test calls, with only the policy name changed: n_steps=16 and every other default."""
-    with pytest.warns(UserWarning, match="whole rollout"):  # RecurrentPPO's default batch_size=128 > 16
-        model = MemoPPO(policy, env, n_steps=16, seed=0, **kwargs)
-    model.learn(total_timesteps=steps)
-    assert model.num_timesteps >= steps
-    assert all(th.isfinite(p).all() for p in model.policy.parameters())
