@@ -71,36 +71,75 @@ def test_memo_ppo_solves_cue_recall_where_memoryless_ppo_cannot(train_prefix):
     assert score(memo) > 0.9
 
 
-@pytest.mark.slow
-def test_cartpole_no_vel_reaches_450(tmp_path):
-    """
-    Within the zoo's tuned ppo_lstm budget (100k steps, 8 envs, VecNormalize), MemoPPO must reach a mean eval
-    reward of 450.
+# ---------------------------------------------------------------------- slow: 3 seeds, a majority must learn
+SEEDS = (0, 1, 2)
 
-    "Reaches within 100k" is read as rl-zoo3 and SB3 measure it during training: an ``EvalCallback`` every 10k
-    steps (10 deterministic episodes on a separate env with the synced normalisation), and its best mean must be
-    >= 450. Settings: zoo_configs/memo_ppo.yml's CartPoleNoVel-v1 entry (the zoo's PPO settings, Tanh,
+
+def _on_seeds(train, seeds=SEEDS) -> list[float]:
+    """Run ``train(seed)`` for each seed, two processes at a time with one torch thread each."""
+    import multiprocessing as mp
+    from concurrent.futures import ProcessPoolExecutor
+
+    with ProcessPoolExecutor(max_workers=2, mp_context=mp.get_context("spawn")) as pool:
+        return list(pool.map(train, seeds))
+
+
+def _tmaze50_final_eval(seed: int) -> float:
+    """zoo_configs/memo_ppo.yml's TMaze50 entry for 50k env-steps (``compare --quick``'s budget), then 40 trials."""
+    th.set_num_threads(1)
+    import sb3_memo  # noqa: F401  (registers the env ids in the spawned worker)
+
+    model = MemoPPO(
+        "MlpPolicy",
+        make_vec_env("sb3_memo/TMaze50-v0", n_envs=8, seed=seed),
+        n_steps=128,
+        batch_size=128,
+        n_epochs=10,
+        ent_coef=0.01,
+        learning_rate=3e-4,
+        train_prefix="grad",
+        old_policy="behaviour",
+        seed=seed,
+        policy_kwargs=dict(
+            ortho_init=False,
+            activation_fn=th.nn.ReLU,
+            net_arch=dict(pi=[64], vf=[64]),
+            memory_kwargs=dict(d_model=64, n_layers=1, n_heads=4, d_ff=128, l_seg=16, l_sum=2, seg_jitter=0.2),
+        ),
+    )
+    model.learn(50_000)
+    env = make_vec_env("sb3_memo/TMaze50-v0", n_envs=1, seed=1000 + seed)
+    mean, _ = evaluate_policy(model, env, n_eval_episodes=40, deterministic=True, warn=False)
+    return float(mean)
+
+
+@pytest.mark.slow
+def test_tmaze50_is_solved_by_a_majority_of_seeds():
+    """
+    T-Maze 50: the clue at step 0, the decision at step 51, three summaries apart; a memoryless policy scores
+    0.5. At least 2 of 3 seeds must score >= 0.95 after 50k env-steps (the docs' T-Maze 50 results: 3 of 3).
+    """
+    finals = _on_seeds(_tmaze50_final_eval)
+    assert sum(f >= 0.95 for f in finals) >= 2, f"final evaluations of seeds {SEEDS}: {finals}"
+
+
+def _cartpole_no_vel_best_eval(seed: int) -> float:
+    """
+    zoo_configs/memo_ppo.yml's CartPoleNoVel-v1 entry (the zoo's tuned ppo_lstm settings, Tanh,
     ``train_prefix="no_grad"``, learning rate ``lin_5e-4``, a separate critic core like the zoo's
-    ``enable_critic_lstm=True``, ``VecNormalize`` without reward normalisation). Measured results and run times:
-    the MemoPPO docs page ("Learning checks").
+    ``enable_critic_lstm=True``, ``VecNormalize`` without reward normalisation) for 100k env-steps, with an
+    ``EvalCallback`` every 10k steps (10 deterministic episodes on a separate env with the synced normalisation),
+    as rl-zoo3 and SB3 measure "reaches within 100k". Returns the best evaluation.
     """
     # One thread: the result is then the same from run to run on a machine (with more, the order of float sums
-    # changes, and so does the trajectory of this noisy run); one thread is also the fastest at these sizes.
-    threads = th.get_num_threads()
+    # changes, and so does the trajectory of this noisy run).
     th.set_num_threads(1)
-    try:
-        _train_and_evaluate_cartpole_no_vel(tmp_path)
-    finally:
-        th.set_num_threads(threads)
-
-
-def _train_and_evaluate_cartpole_no_vel(tmp_path) -> None:
     import rl_zoo3.import_envs  # noqa: F401  (registers CartPoleNoVel-v1)
     from stable_baselines3.common.callbacks import EvalCallback
     from stable_baselines3.common.utils import LinearSchedule
 
-    env = VecNormalize(make_vec_env("CartPoleNoVel-v1", n_envs=8, seed=0), norm_reward=False)
-    eval_env = VecNormalize(make_vec_env("CartPoleNoVel-v1", n_envs=1, seed=1000), norm_reward=False, training=False)
+    env = VecNormalize(make_vec_env("CartPoleNoVel-v1", n_envs=8, seed=seed), norm_reward=False)
+    eval_env = VecNormalize(make_vec_env("CartPoleNoVel-v1", n_envs=1, seed=1000 + seed), norm_reward=False, training=False)
     model = MemoPPO(
         "MlpPolicy",
         env,
@@ -114,7 +153,7 @@ def _train_and_evaluate_cartpole_no_vel(tmp_path) -> None:
         clip_range=LinearSchedule(0.2, 0.0, 1.0),
         train_prefix="no_grad",
         old_policy="behaviour",  # the entry as measured: segment randomisation, a length per minibatch
-        seed=0,
+        seed=seed,
         policy_kwargs=dict(
             ortho_init=False,
             shared_memory=False,
@@ -122,10 +161,14 @@ def _train_and_evaluate_cartpole_no_vel(tmp_path) -> None:
             memory_kwargs=dict(d_model=64, n_layers=1, n_heads=4, d_ff=128, l_seg=16, l_sum=2, seg_jitter=0.2),
         ),
     )
-    evaluation = EvalCallback(
-        eval_env, n_eval_episodes=10, eval_freq=10_000 // 8, deterministic=True, warn=False, log_path=str(tmp_path)
-    )
+    evaluation = EvalCallback(eval_env, n_eval_episodes=10, eval_freq=10_000 // 8, deterministic=True, warn=False)
     model.learn(100_000, callback=evaluation)
-    history = [float(np.mean(r)) for r in evaluation.evaluations_results]
-    assert len(history) == 10
-    assert evaluation.best_mean_reward >= 450, f"eval means every 10k steps: {history}"
+    assert len(evaluation.evaluations_results) == 10
+    return float(evaluation.best_mean_reward)
+
+
+@pytest.mark.slow
+def test_cartpole_no_vel_reaches_450_in_a_majority_of_seeds():
+    """Within the zoo's tuned ppo_lstm budget (100k steps), the best evaluation reaches 450 in 2 of 3 seeds."""
+    best = _on_seeds(_cartpole_no_vel_best_eval)
+    assert sum(b >= 450 for b in best) >= 2, f"best evaluations of seeds {SEEDS}: {best}"

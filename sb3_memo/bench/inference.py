@@ -95,8 +95,8 @@ class InferenceSettings:
     :param envs: Env counts (batch sizes of one ``step`` call).
     :param steps: Trial steps ``t`` at which to measure.
     :param variants: Any of ``memo``, ``fct``, ``stream_memo``, ``stream_fct``, ``lstm``.
-    :param config: The base memory config (default: :meth:`MemoConfig.paper`); the variants change
-        only ``variant`` and ``stream_window``.
+    :param config: The base memory config (default: :meth:`MemoConfig.paper() <sb3_memo.memory.MemoConfig.paper>`);
+        the variants change only ``variant`` and ``stream_window``.
     :param repeats: Timed windows per setting, each from a fresh copy of the state (median over windows reported).
     :param fct_steps: Timed steps per window for FCT and the LSTM (Memo variants time ``l_seg`` steps).
     :param warmup: Untimed steps before each window.

@@ -41,7 +41,9 @@ class TrialHistory:
         self.n_envs, self.max_steps = n_envs, max_steps
         self._chunks: list[list[np.ndarray]] = [[] for _ in range(n_envs)]
         self.lengths = np.zeros(n_envs, dtype=np.int64)
+        #: Steps dropped so far by ``max_steps``, over all envs.
         self.truncated_steps = 0
+        #: How many times steps were dropped (once per ``extend`` that went past ``max_steps``).
         self.truncation_events = 0
 
     def clear(self, env: int) -> None:
@@ -280,6 +282,14 @@ class MemoRolloutBuffer(RolloutBuffer):
 
     # ------------------------------------------------------------------ sampling
     def get(self, batch_size: int | None = None) -> Generator[MemoRolloutBufferSamples, None, None]:
+        """
+        The rollout's minibatches, each of about ``batch_size`` loss transitions packed as rows of trial pieces.
+
+        A minibatch of the same rows as one of the previous call (always, when one minibatch holds the whole
+        rollout) is reused, not rebuilt: rows do not depend on the weights.
+
+        :param batch_size: Loss transitions per minibatch (default: the whole rollout).
+        """
         assert self.full, "The rollout buffer must be full before sampling."
         batch_size = batch_size or self.buffer_size * self.n_envs
         chunks = self.chunks()

@@ -31,7 +31,7 @@ from sb3_memo.memory import MemoConfig, MemoTransformer
 
 def make_memory_config(memory_kwargs: dict[str, Any] | MemoConfig | None) -> MemoConfig:
     """
-    Build a validated :class:`MemoConfig` from ``policy_kwargs["memory_kwargs"]``.
+    Build a validated :class:`~sb3_memo.memory.MemoConfig` from ``policy_kwargs["memory_kwargs"]``.
 
     :param memory_kwargs: A config, a dict of its fields (``{"preset": "paper", ...}`` starts from the
         paper's preset), or ``None`` for the defaults.

@@ -9,6 +9,7 @@ import torch as th
 
 from sb3_memo.memory import MemoState
 
+#: Observations as tensors: one tensor, or a dict of them for Dict observation spaces.
 TensorObs = th.Tensor | dict[str, th.Tensor]
 
 

@@ -7,7 +7,8 @@ import numpy as np
 
 Cell = tuple[int, int]
 
-# 4-connected moves as (d_row, d_col); the ball in PointMaze cannot squeeze diagonally between two wall blocks either.
+#: The 4-connected moves as ``(d_row, d_col)``: up, down, left, right (the ball in PointMaze cannot squeeze
+#: diagonally between two wall blocks either).
 NEIGHBOURS: tuple[Cell, ...] = ((-1, 0), (1, 0), (0, -1), (0, 1))
 
 

@@ -34,6 +34,7 @@ from sb3_memo.common.policies import MemoActorCriticPolicy
 from sb3_memo.common.type_aliases import MemoStates
 from sb3_memo.memo_ppo.policies import CnnMemoPolicy, MemoPolicy, MlpMemoPolicy, MultiInputMemoPolicy
 
+#: The type of the model itself: ``learn()`` returns the model it was called on, as in SB3.
 SelfMemoPPO = TypeVar("SelfMemoPPO", bound="MemoPPO")
 
 OLD_POLICY_MODES = ("update", "behaviour")

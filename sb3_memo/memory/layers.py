@@ -60,6 +60,7 @@ class RMSNorm(nn.Module):
         self.weight = nn.Parameter(th.ones(dim))
 
     def forward(self, x: th.Tensor) -> th.Tensor:
+        """Normalise ``x`` over its last axis and apply the gain."""
         return F.rms_norm(x, (x.shape[-1],), self.weight, self.eps)
 
 
@@ -139,6 +140,16 @@ class CausalSelfAttention(nn.Module):
         self.dropout = config.dropout
 
     def forward(self, x: th.Tensor, cos: th.Tensor, sin: th.Tensor, mask: th.Tensor, kv: KVSource) -> th.Tensor:
+        """
+        Attend from the ``(B, T, d_model)`` tokens ``x`` to everything ``kv`` holds after storing their keys and values.
+
+        :param x: ``(B, T, d_model)`` input tokens (already normed).
+        :param cos: RoPE table of :func:`rope_angles` for the tokens' positions.
+        :param sin: RoPE table of :func:`rope_angles` for the tokens' positions.
+        :param mask: ``(B, 1, T, K)`` boolean attention mask over the ``K`` keys (see :func:`attend`).
+        :param kv: Where the keys and values are read from and written to.
+        :return: ``(B, T, d_model)``.
+        """
         B, T, C = x.shape
         qkv = self.qkv(x).view(B, T, 3, self.n_heads, self.head_dim).permute(2, 0, 3, 1, 4)  # (3, B, H, T, hd)
         q, k = apply_rope(qkv[:2], cos, sin)  # queries and keys rotated in one go
@@ -163,6 +174,7 @@ class MLP(nn.Module):
         self.down = nn.Linear(config.d_ff, config.d_model, bias=False)
 
     def forward(self, x: th.Tensor) -> th.Tensor:
+        """Apply the MLP to ``(..., d_model)`` tokens."""
         # The tanh approximation is the reference code's ``gelu_new``, and twice as fast as erf on CPU.
         if self.gate is not None:
             return self.down(F.gelu(self.gate(x), approximate="tanh") * self.up(x))
@@ -187,6 +199,12 @@ class Block(nn.Module):
     def forward(
         self, x: th.Tensor, cos: th.Tensor, sin: th.Tensor, mask: th.Tensor, kv: KVSource, scale: float = 1.0
     ) -> th.Tensor:
+        """
+        Run the block on ``(B, T, d_model)`` tokens; the arguments are those of :meth:`CausalSelfAttention.forward`.
+
+        :param scale: Factor on both residual branches (for a block kept under depth dropout).
+        :return: ``(B, T, d_model)``.
+        """
         # ``scale`` rescales the residual branches of a block kept under depth dropout.
         h = self.resid_dropout(self.attn(self.attn_norm(x), cos, sin, mask, kv))
         x = x + (h if scale == 1.0 else scale * h)
