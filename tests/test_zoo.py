@@ -55,12 +55,46 @@ def test_register_zoo_fills_the_zoo_registries_in_place():
         assert algo in HYPERPARAMS_SAMPLER and algo in HYPERPARAMS_CONVERTER
 
 
-def test_bundled_config_is_added_only_when_no_config_is_given():
+def zoo_file(algo: str) -> Path:
+    import rl_zoo3
+
+    return Path(rl_zoo3.__file__).resolve().parent / "hyperparams" / f"{algo}.yml"
+
+
+@pytest.mark.parametrize(
+    ("algo", "env_id", "expected"),
+    [
+        ("ppo_lstm", TMAZE, (zoo.CONFIG_DIR / "ppo_lstm.yml", TMAZE)),  # ours has it
+        ("ppo_lstm", "CartPoleNoVel-v1", (zoo.CONFIG_DIR / "ppo_lstm.yml", "CartPoleNoVel-v1")),  # both: ours first
+        ("ppo_lstm", "MountainCarContinuousNoVel-v0", (zoo_file("ppo_lstm"), "MountainCarContinuousNoVel-v0")),
+        ("ppo_lstm", "Foo-v0", (zoo.CONFIG_DIR / "ppo_lstm.yml", "default")),  # neither: our fixed default
+        ("memo_ppo", "CartPole-v1", (zoo.CONFIG_DIR / "memo_ppo.yml", "default")),
+        ("memo_rmt", TMAZE, (zoo.CONFIG_DIR / "memo_rmt.yml", TMAZE)),
+        ("ppo", "CartPole-v1", (zoo_file("ppo"), "CartPole-v1")),
+        ("no_such_algo", "CartPole-v1", (None, None)),
+    ],
+)
+def test_resolve_config_prefers_an_entry_for_the_env_over_a_default(algo, env_id, expected):
+    assert zoo.resolve_config(algo, env_id) == expected
+
+
+def test_train_gets_the_bundled_file_only_when_its_entry_is_used(capsys):
     added = zoo._with_default_config(["--algo", "memo_ppo", "--env", TMAZE])
     assert added[-2:] == ["--conf-file", str(zoo.CONFIG_DIR / "memo_ppo.yml")]
-    assert zoo._with_default_config(["--algo=ppo_lstm"])[-1].endswith("zoo_configs/ppo_lstm.yml")
-    assert zoo._with_default_config(["--algo", "memo_ppo", "-conf", "mine.yml"]) == ["--algo", "memo_ppo", "-conf", "mine.yml"]
-    assert zoo._with_default_config(["--algo", "ppo"]) == ["--algo", "ppo"]  # no bundled file: the zoo's own
+    out = capsys.readouterr().out
+    assert f"hyperparameters for memo_ppo on {TMAZE} from {zoo.CONFIG_DIR / 'memo_ppo.yml'} (entry '{TMAZE}')" in out
+
+    # rl-zoo3's tuned entry (16 envs, normalisation), not our default: the zoo reads its own file
+    argv = ["--algo", "ppo_lstm", "--env", "MountainCarNoVel-v0"]
+    assert zoo._with_default_config(argv) == argv
+    assert f"from {zoo_file('ppo_lstm')} (entry 'MountainCarNoVel-v0')" in capsys.readouterr().out
+    assert yaml.safe_load(zoo_file("ppo_lstm").read_text())["MountainCarNoVel-v0"]["n_envs"] == 16
+
+    assert zoo._with_default_config(["--algo=memo_ppo", "--env=Foo-v0"])[-1].endswith("zoo_configs/memo_ppo.yml")
+    assert "(entry 'default', no entry for Foo-v0)" in capsys.readouterr().out
+    given = ["--algo", "memo_ppo", "-conf", "mine.yml"]
+    assert zoo._with_default_config(given) == given
+    assert capsys.readouterr().out == ""  # the zoo says which file it reads
 
 
 def test_config_variants_differ_from_memo_ppo_only_in_the_variant():
@@ -149,20 +183,81 @@ def test_optimize_with_sqlite_storage_completes(tmp_path, monkeypatch):
     for trial in study.trials:  # --trial-id reloads a trial through the converter: a valid MemoPPO config
         hyperparams = HYPERPARAMS_CONVERTER["memo_ppo"](trial.params)
         MemoConfig(**hyperparams["policy_kwargs"]["memory_kwargs"])
-        assert 1 <= hyperparams["batch_size"] <= hyperparams["n_steps"]
+        assert 2 <= hyperparams["batch_size"] <= 2 * hyperparams["n_steps"]  # n_envs:2
+        assert hyperparams["batch_size"] == trial.user_attrs["batch_size"]
+        # main() told the sampler the episode length (51 steps): every l_seg it offers is shorter
+        assert trial.distributions["l_seg"].choices == (16, 32)
+
+
+def test_tuning_reads_the_episode_length_of_the_env():
+    import rl_zoo3.import_envs  # noqa: F401  (registers CartPoleNoVel-v1)
+
+    assert zoo._tuning_episode_steps(["--algo", "memo_ppo", "--env", TMAZE, "-optimize"]) == 51
+    assert zoo._tuning_episode_steps(["--env", TMAZE, "-optimize", "--env-kwargs", "max_episode_steps:20"]) == 20
+    assert zoo._tuning_episode_steps(["--algo", "memo_ppo", "--env", TMAZE]) is None  # no tuning: no env made
+    assert zoo.episode_length("CartPoleNoVel-v1") == 500  # the zoo's TimeLimit, inside its velocity mask
+    assert zoo.episode_length("sb3_memo/DarkKeyToDoorTrial-v0") == 500  # the trial, not the inner episode (50)
+    assert zoo.episode_length("sb3_memo/DarkKeyToDoorTrial-v0", {"trial_episodes": 3}) is None
+
+
+def sample_many(sampler, n_envs: int, n: int = 200, seed: int = 0) -> list[dict]:
+    import optuna
+
+    study = optuna.create_study(sampler=optuna.samplers.RandomSampler(seed=seed))
+    drawn = []
+    for _ in range(n):
+        trial = study.ask()
+        drawn.append(sampler(trial, 0, n_envs, {}))
+        study.tell(trial, 0.0)
+    return drawn
+
+
+def test_sampler_fits_short_episodes_and_the_rollout():
+    # Without the episode length, 51-step T-Maze episodes got l_seg=128 (no summary ever written) and,
+    # with 8 envs, minibatches of 4 transitions.
+    for hyperparams in sample_many(zoo.make_memo_sampler(("memo", "rmt", "fct"), episode_steps=51), n_envs=8):
+        memory = MemoConfig(**hyperparams["policy_kwargs"]["memory_kwargs"])
+        n_steps, batch_size = hyperparams["n_steps"], hyperparams["batch_size"]
+        assert memory.l_seg < 51
+        assert n_steps >= 2 * memory.l_seg and batch_size >= 2 * memory.l_seg  # a row writes and reads a summary
+        assert (n_steps * 8) % batch_size == 0 and batch_size <= min(n_steps * 8, 4096)
+        assert memory.variant == "fct" or 1 <= memory.l_sum <= memory.l_seg // 4
+    for n_envs in (1, 3, 6):  # minibatches still divide the rollout when n_envs is not a power of 2
+        for hyperparams in sample_many(zoo.make_memo_sampler(("memo",), episode_steps=51), n_envs=n_envs, n=50):
+            assert (hyperparams["n_steps"] * n_envs) % hyperparams["batch_size"] == 0
+
+
+def test_sampler_reaches_the_full_range_on_long_episodes():
+    for episode_steps in (None, 2000):
+        drawn = sample_many(zoo.make_memo_sampler(("memo",), episode_steps=episode_steps), n_envs=8, n=300)
+        l_segs = {h["policy_kwargs"]["memory_kwargs"]["l_seg"] for h in drawn}
+        assert l_segs == {16, 32, 64, 128}
+        assert {h["n_steps"] for h in drawn} == {2**k for k in range(5, 12)}
+        assert min(h["batch_size"] for h in drawn) == 32 and max(h["batch_size"] for h in drawn) == 4096
+    very_short = sample_many(zoo.make_memo_sampler(("memo",), episode_steps=10), n_envs=1, n=20)
+    assert {h["policy_kwargs"]["memory_kwargs"]["l_seg"] for h in very_short} == {8}
+
+
+def test_converter_is_a_function_of_the_stored_params():
+    sample = zoo.make_memo_sampler(("memo", "rmt", "fct"), episode_steps=51)
+    import optuna
+
+    study = optuna.create_study(sampler=optuna.samplers.RandomSampler(seed=1))
+    for _ in range(20):
+        trial = study.ask()
+        hyperparams = sample(trial, 0, 8, {})
+        study.tell(trial, 0.0)
+        assert zoo.convert_memo_params(study.trials[-1].params) == hyperparams
+    # Studies from before batch_size_pow stored batch_split_pow: batch_size = n_steps / 2**k
+    legacy = {**study.trials[-1].params, "n_steps_pow": 7, "batch_split_pow": 2}
+    del legacy["batch_size_pow"]
+    assert zoo.convert_memo_params(legacy)["batch_size"] == 32
 
 
 def test_sampler_fixes_the_variant_of_memo_fct_and_memo_rmt():
-    import optuna
-
     for variants in (("memo", "rmt", "fct"), ("fct",), ("rmt",)):
-        sample = zoo.make_memo_sampler(variants)
-        study = optuna.create_study(sampler=optuna.samplers.RandomSampler(seed=0))
-        for _ in range(30):
-            trial = study.ask()
-            config = MemoConfig(**sample(trial, 0, 2, {})["policy_kwargs"]["memory_kwargs"])
-            assert config.variant in variants
-            study.tell(trial, 0.0)
+        drawn = sample_many(zoo.make_memo_sampler(variants), n_envs=2, n=30)
+        assert {MemoConfig(**h["policy_kwargs"]["memory_kwargs"]).variant for h in drawn} == set(variants)
 
 
 def test_unknown_subcommand_lists_the_commands(capsys):
@@ -171,13 +266,15 @@ def test_unknown_subcommand_lists_the_commands(capsys):
     with pytest.raises(SystemExit) as error:
         zoo.main(["recordvideo", "--algo", "memo_ppo"])
     assert "unknown command 'recordvideo'" in str(error.value)
-    for command in ("train", "enjoy", "record_video", "load_from_hub"):
+    for command in ("train", "enjoy", "record_video", "record_training", "push_to_hub", "load_from_hub"):
         assert command in str(error.value)
     zoo.main(["--help"])
-    assert "record_video" in capsys.readouterr().out
+    out = capsys.readouterr().out
+    for command in zoo.COMMANDS:
+        assert f"  {command} " in out
 
 
-@pytest.mark.parametrize("command", ["record_video", "load_from_hub"])
+@pytest.mark.parametrize("command", ["record_video", "record_training", "push_to_hub", "load_from_hub"])
 def test_zoo_scripts_accept_the_memo_algos(command, capsys, monkeypatch):
     from sb3_memo import zoo
 
