@@ -3,19 +3,23 @@
 
 Top to bottom:
 
-1. **Check the input** in this process (:func:`plan_runs`): the env id, the algorithms, the seeds and that every
-   algorithm's config file (``zoo_configs/<algo>.yml``) has an entry for the env. Bad input is one line on stderr.
+1. **Check the input** in this process (:func:`plan_runs`): the env id, the algorithms, the seeds and every
+   algorithm's config entry for the env (``zoo_configs/<algo>.yml``). Where our file (or the zoo's) has no entry,
+   the algorithm gets :func:`matched_default_entry`: one set of PPO settings and one budget for every algorithm.
+   Bad input is one line on stderr.
 2. **Run** every (algorithm, seed) in its own spawned process, up to ``--jobs`` at a time (:func:`train_and_evaluate`).
    A run is rl-zoo3's own pipeline: its ``ExperimentManager`` reads and preprocesses the hyperparameters (schedules,
    ``normalize``, ``policy_kwargs``, wrappers) and builds the envs and the model, as ``python -m sb3_memo.zoo train``
    would, and saves the model in the zoo's layout. The callback of :func:`make_eval_callback` evaluates it every
-   ``timesteps / n_evals`` env-steps on separate eval envs (fixed eval seeds, so every run meets the same tasks);
-   the final model is also evaluated under each ``--stream-window``.
+   ``timesteps / n_evals`` env-steps on separate eval envs (fixed eval seeds, so every run meets the same tasks)
+   and then saves the run's checkpoint (:func:`save_checkpoint`), which ``--resume`` continues from
+   (:func:`find_checkpoint`); the final model is also evaluated under each ``--stream-window``.
 3. **Watch**: a rich live view with one progress bar per run and a status table.
 4. **Report** (:func:`summarize`, :func:`write_outputs`): a final table (mean +- std over seeds of the eval return,
    success and SPL where the env reports them, at fixed checkpoints and at the end; env-steps to a threshold;
-   env-steps/s; wall time; peak RSS), ``results.json``, ``results.csv`` and PNG figures. Results are written after
-   every finished run, so an interrupted comparison keeps what finished.
+   env-steps/s; wall time; peak RSS), ``results.json``, ``results.csv``, PNG figures and the ``evaluations/`` folder
+   that rl-zoo3's plotting scripts read. Results are written after every finished run, so an interrupted comparison
+   keeps what finished.
 """
 
 from __future__ import annotations
@@ -31,13 +35,14 @@ import os
 import platform
 import queue
 import resource
+import shutil
 import signal
 import sys
 import time
 import traceback
 from collections import defaultdict
-from collections.abc import Iterator, Sequence
-from dataclasses import dataclass
+from collections.abc import Callable, Iterator, Sequence
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -56,6 +61,36 @@ DEFAULT_THRESHOLDS: dict[str, float] = {
     "PendulumNoVel-v1": -400.0,  # the zoo's ppo_lstm reaches -218 +- 140 at 100k steps
     **{f"sb3_memo/TMaze{length}-v0": 0.9 for length in (50, 200, 1000)},  # 0.5 is chance, 1.0 perfect recall
 }
+
+
+#: The matched default pair: the PPO settings and budget that every algorithm of MATCHED_DEFAULT_ALGOS gets on an env
+#: whose config file (one compare reads by default) has no entry. The values are the shared constructor defaults of
+#: MemoPPO and RecurrentPPO, written out so that a changed default cannot unmatch them, with 8 envs and the budget
+#: of the bundled files' ``default:`` entries.
+MATCHED_DEFAULT: dict[str, Any] = {
+    "n_envs": 8,
+    "n_timesteps": 1_000_000,
+    "n_steps": 128,
+    "batch_size": 128,
+    "n_epochs": 10,
+    "gamma": 0.99,
+    "gae_lambda": 0.95,
+    "clip_range": 0.2,
+    "ent_coef": 0.0,
+    "learning_rate": 3e-4,
+    "normalize": False,
+}
+#: Each algorithm's own network defaults; only the variant of memo_fct and memo_rmt has to be said.
+MATCHED_DEFAULT_ALGOS: dict[str, dict[str, Any]] = {
+    "memo_ppo": {},
+    "memo_fct": {"policy_kwargs": "dict(memory_kwargs=dict(variant='fct'))"},
+    "memo_rmt": {"policy_kwargs": "dict(memory_kwargs=dict(variant='rmt'))"},
+    "ppo_lstm": {},
+    "ppo": {},
+}
+CHECKPOINT_DIR = "checkpoint"  # the folder, in a run's folder, of its latest checkpoint
+# For tests: a run kills its own process (SIGKILL) right after saving the checkpoint of this evaluation, as a crash.
+KILL_AFTER_EVALS_ENV = "SB3_MEMO_COMPARE_KILL_AFTER_EVALS"
 
 
 class CompareError(ValueError):
@@ -81,20 +116,23 @@ class RunSpec:
     out_dir: str
     threads: int
     command: str = ""
+    entry: dict[str, Any] = field(default_factory=dict)
+    matched_default: bool = False
+    resume: str | None = None
 
     @property
     def key(self) -> str:
         return f"{self.algo}/seed{self.seed}"
 
 
-def config_entry(config: Path, env_id: str) -> dict[str, Any]:
+def config_entry(config: Path, env_id: str) -> dict[str, Any] | None:
     """
-    The entry for ``env_id`` in a zoo config file (no ``default`` fallback: compared budgets must be explicit).
+    The entry for ``env_id`` in a zoo config file (never its ``default`` entry: compared budgets must be explicit).
 
     :param config: A zoo YAML file.
     :param env_id: The env id (the entry's key).
-    :return: The entry.
-    :raise CompareError: When the file is missing, unreadable or has no such entry.
+    :return: The entry, or ``None`` when the file has none for ``env_id``.
+    :raise CompareError: When the file is missing or unreadable.
     """
     import yaml
 
@@ -105,10 +143,38 @@ def config_entry(config: Path, env_id: str) -> dict[str, Any]:
     except yaml.YAMLError as error:
         raise CompareError(f"config file {config} is not valid YAML: {str(error).splitlines()[0]}") from error
     if not isinstance(entries, dict) or not isinstance(entries.get(env_id), dict):
-        raise CompareError(
-            f"config file {config} has no entry {env_id!r} (compare needs an explicit entry per env; 'default' is not used)"
-        )
+        return None
     return entries[env_id]
+
+
+def matched_default_entry(algo: str, observation_space: Any) -> dict[str, Any]:
+    """
+    The entry of ``algo`` in the matched default pair: ``MATCHED_DEFAULT`` and the algorithm's own network.
+
+    :param algo: One of ``MATCHED_DEFAULT_ALGOS``.
+    :param observation_space: The env's observation space, which picks the policy (``Mlp``, ``Cnn`` or ``MultiInput``).
+    :return: A config entry, as a zoo YAML file would hold it.
+    """
+    from gymnasium import spaces
+    from stable_baselines3.common.preprocessing import is_image_space
+
+    if isinstance(observation_space, spaces.Dict):
+        kind = "MultiInput"
+    elif is_image_space(observation_space, check_channels=False):
+        kind = "Cnn"
+    else:
+        kind = "Mlp"
+    policy = f"{kind}LstmPolicy" if algo == "ppo_lstm" else f"{kind}Policy"
+    return {**MATCHED_DEFAULT, "policy": policy, **MATCHED_DEFAULT_ALGOS[algo]}
+
+
+def describe_default(algo: str, config: str, env_id: str) -> str:
+    """The line that says ``algo`` gets the matched default pair on ``env_id``."""
+    settings = ", ".join(f"{k} {v}" for k, v in MATCHED_DEFAULT.items() if k != "normalize")
+    return (
+        f"no entry for {env_id} in {Path(config).name}: using the matched default pair for {algo} ({settings}, "
+        f"no normalisation; {algo}'s own network defaults)"
+    )
 
 
 def config_path(algo: str, conf_dir: str | None = None) -> Path:
@@ -132,6 +198,11 @@ def config_path(algo: str, conf_dir: str | None = None) -> Path:
 
 def is_trial_env(env_id: str, env_kwargs: dict[str, Any] | None = None) -> bool:
     """Whether ``gym.make(env_id)`` returns a :class:`~sb3_memo.common.wrappers.TrialWrapper` env."""
+    return _env_facts(env_id, env_kwargs)[0]
+
+
+def _env_facts(env_id: str, env_kwargs: dict[str, Any] | None = None) -> tuple[bool, Any]:
+    # Whether the env is a trial env, and its observation space, from one gym.make.
     import gymnasium as gym
 
     from sb3_memo.common.wrappers import TrialWrapper
@@ -141,11 +212,32 @@ def is_trial_env(env_id: str, env_kwargs: dict[str, Any] | None = None) -> bool:
         layer = env
         while isinstance(layer, gym.Wrapper):
             if isinstance(layer, TrialWrapper):
-                return True
+                return True, env.observation_space
             layer = layer.env
-        return False
+        return False, env.observation_space
     finally:
         env.close()
+
+
+def _entries(
+    configs: dict[str, Path], env_id: str, own_files: bool, observation_space: Any
+) -> tuple[dict[str, dict[str, Any]], set[str]]:
+    # Each algo's entry, and the algos that got the matched default pair for want of one.
+    entries, defaulted = {}, set()
+    for algo, path in configs.items():
+        entry = config_entry(path, env_id)
+        if entry is None:
+            # Files of the user's own (--conf-dir) must say what they compare; ours get the matched default pair.
+            if own_files or algo not in MATCHED_DEFAULT_ALGOS:
+                covered = "" if own_files else f"; the matched default pair covers {', '.join(MATCHED_DEFAULT_ALGOS)}"
+                raise CompareError(
+                    f"config file {path} has no entry {env_id!r} (compare needs an explicit entry per env; "
+                    f"'default' is not used{covered})"
+                )
+            entry = matched_default_entry(algo, observation_space)
+            defaulted.add(algo)
+        entries[algo] = entry
+    return entries, defaulted
 
 
 def plan_runs(args: argparse.Namespace) -> list[RunSpec]:
@@ -178,7 +270,7 @@ def plan_runs(args: argparse.Namespace) -> list[RunSpec]:
     if any(window < 1 for window in args.stream_window):
         raise CompareError(f"--stream-window values must be >= 1, got {args.stream_window}")
     try:
-        trial = is_trial_env(args.env)
+        trial, observation_space = _env_facts(args.env)
     except Exception as error:
         raise CompareError(f"cannot make env {args.env!r}: {type(error).__name__}: {error}") from error
     if args.eval_trial_steps is not None and (args.eval_trial_steps < 1 or not trial):
@@ -188,7 +280,8 @@ def plan_runs(args: argparse.Namespace) -> list[RunSpec]:
         )
 
     configs = {algo: config_path(algo, args.conf_dir) for algo in args.algos}
-    budgets = {algo: int(float(config_entry(path, args.env).get("n_timesteps", 0))) for algo, path in configs.items()}
+    entries, defaulted = _entries(configs, args.env, args.conf_dir is not None, observation_space)
+    budgets = {algo: int(float(entry.get("n_timesteps", 0))) for algo, entry in entries.items()}
     if args.timesteps is not None:
         timesteps = args.timesteps
     else:
@@ -218,6 +311,8 @@ def plan_runs(args: argparse.Namespace) -> list[RunSpec]:
             out_dir=str(args.out),
             threads=threads,
             command=getattr(args, "command_line", ""),
+            entry=entries[algo],
+            matched_default=algo in defaulted,
         )
         for seed in range(args.seeds)
         for algo in args.algos
@@ -321,13 +416,27 @@ def stream_window(model: Any, window: int) -> Iterator[None]:
             core.config = config
 
 
-def make_eval_callback(spec: RunSpec, eval_env: Any, trial: bool, log_path: str | None = None) -> Any:
+def make_eval_callback(
+    spec: RunSpec,
+    eval_env: Any,
+    trial: bool,
+    log_path: str | None = None,
+    on_evaluation: Callable[[Any], None] | None = None,
+) -> Any:
     """
     The SB3 callback of a run: periodic evaluation, time accounting and progress messages.
 
     With ``log_path``, every evaluation also rewrites ``<log_path>/evaluations.npz`` in the format of SB3's
     ``EvalCallback`` (``timesteps``, ``results`` and ``ep_lengths``, one row per evaluation), which rl-zoo3's
     plotting scripts read.
+
+    :param spec: The run.
+    :param eval_env: The eval VecEnv.
+    :param trial: ``eval_env`` is a trial env.
+    :param log_path: The folder of ``evaluations.npz`` (``None``: not written).
+    :param on_evaluation: Called with the callback after each periodic evaluation (not the final one), e.g. to save
+        a checkpoint.
+    :return: The callback; its ``restore(state)`` continues from a checkpoint's evaluations.
     """
     from stable_baselines3.common.callbacks import BaseCallback
     from stable_baselines3.common.vec_env import sync_envs_normalization
@@ -342,6 +451,13 @@ def make_eval_callback(spec: RunSpec, eval_env: Any, trial: bool, log_path: str 
             self._next = 1
             self._last_report = 0.0
             self._start = time.perf_counter()
+            self._start_steps = 0
+
+        def restore(self, state: dict[str, Any]) -> None:
+            self.evaluations = list(state["evaluations"])
+            self.npz = {k: list(v) for k, v in state["npz"].items()}
+            self._next = len(self.evaluations) + 1
+            self._start_steps = int(state["env_steps"])
 
         def evaluate_now(self) -> dict[str, Any]:
             start = time.perf_counter()
@@ -359,13 +475,15 @@ def make_eval_callback(spec: RunSpec, eval_env: Any, trial: bool, log_path: str 
 
         def fps(self) -> float:
             seconds = time.perf_counter() - self._start - self.eval_seconds
-            return self.model.num_timesteps / max(seconds, 1e-9)
+            return (self.model.num_timesteps - self._start_steps) / max(seconds, 1e-9)
 
         def _on_step(self) -> bool:
             if self._next <= spec.n_evals and self.num_timesteps >= self._next * self.every - 0.5:
                 self._next += 1
                 if self._next <= spec.n_evals:  # the last one runs on the final model, after learn()
                     self.evaluate_now()
+                    if on_evaluation is not None:
+                        on_evaluation(self)
             now = time.perf_counter()
             if now - self._last_report > 0.5:
                 self._last_report = now
@@ -391,14 +509,111 @@ def _zoo_args(spec: RunSpec) -> argparse.Namespace:
     )
 
 
+def run_fingerprint(spec: RunSpec) -> dict[str, Any]:
+    """
+    What a checkpoint must share with a run to be continued by it: the comparison's settings and the config entry.
+
+    :param spec: The run.
+    :return: A JSON-able dict, as a checkpoint's ``state.json`` holds it.
+    """
+    fingerprint = {
+        "algo": spec.algo,
+        "env_id": spec.env_id,
+        "seed": spec.seed,
+        "timesteps": spec.timesteps,
+        "n_evals": spec.n_evals,
+        "eval_episodes": spec.eval_episodes,
+        "n_eval_envs": spec.n_eval_envs,
+        "eval_trial_steps": spec.eval_trial_steps,
+        "stream_windows": spec.stream_windows,
+        "hyperparams": {k: repr(v) for k, v in spec.hyperparams.items()},
+        "entry": spec.entry,
+    }
+    return json.loads(json.dumps(fingerprint, default=str))
+
+
+def save_checkpoint(run_dir: Path, env_name: str, model: Any, state: dict[str, Any]) -> Path:
+    """
+    Save a run's checkpoint as ``<run_dir>/checkpoint/``, replacing the previous one.
+
+    It holds ``model.zip``, ``<env_name>/vecnormalize.pkl`` when the run normalises (where rl-zoo3's
+    ``--trained-agent`` looks for it), a copy of ``progress.csv`` and ``state.json`` (``state`` plus the sizes of the
+    monitor files). The new set is written beside the old one and swapped in by renames, so a crash while saving
+    leaves one complete checkpoint.
+
+    :param run_dir: The run's folder (the zoo's ``save_path``).
+    :param env_name: The zoo's name of the env (its id with ``/`` replaced).
+    :param model: The model.
+    :param state: What compare needs to continue: ``fingerprint``, ``env_steps``, ``evaluations``, ``npz``, timings.
+    :return: The checkpoint folder.
+    """
+    final, new, old = (run_dir / f"{CHECKPOINT_DIR}{suffix}" for suffix in ("", ".new", ".old"))
+    shutil.rmtree(new, ignore_errors=True)
+    new.mkdir()
+    model.save(new / "model.zip")
+    vec_normalize = model.get_vec_normalize_env()
+    if vec_normalize is not None:
+        (new / env_name).mkdir()
+        vec_normalize.save(str(new / env_name / "vecnormalize.pkl"))
+    if (run_dir / "progress.csv").is_file():  # the logger flushes every row
+        shutil.copyfile(run_dir / "progress.csv", new / "progress.csv")
+    monitors = {path.name: path.stat().st_size for path in run_dir.glob("*.monitor.csv")}  # flushed every episode
+    (new / "state.json").write_text(json.dumps({**state, "monitor_sizes": monitors}, default=str) + "\n")
+    if final.exists():
+        shutil.rmtree(old, ignore_errors=True)
+        final.rename(old)
+    new.rename(final)
+    shutil.rmtree(old, ignore_errors=True)
+    return final
+
+
+def read_checkpoint(folder: Path) -> dict[str, Any] | None:
+    """A checkpoint's ``state.json``, or ``None`` when ``folder`` holds no complete checkpoint."""
+    try:
+        state = json.loads((folder / "state.json").read_text())
+    except (OSError, ValueError):
+        return None
+    return state if isinstance(state, dict) and (folder / "model.zip").is_file() else None
+
+
+def find_checkpoint(spec: RunSpec) -> Path | None:
+    """
+    The checkpoint that ``spec`` continues from: the newest run folder's of this algorithm, seed and env whose
+    fingerprint (:func:`run_fingerprint`) is the run's.
+
+    :param spec: The run.
+    :return: The checkpoint folder, or ``None`` (the run starts from scratch).
+    """
+    from huggingface_sb3 import EnvironmentName
+
+    name = str(EnvironmentName(spec.env_id))
+    root = Path(spec.out_dir) / "zoo" / f"seed{spec.seed}" / spec.algo
+    runs = [(int(f.name[len(name) + 1 :]), f) for f in root.glob(f"{name}_*") if f.name[len(name) + 1 :].isdigit()]
+    wanted = run_fingerprint(spec)
+    for _, folder in sorted(runs, reverse=True):
+        # checkpoint.old is complete only when a save died between its two renames
+        for candidate in (folder / CHECKPOINT_DIR, folder / f"{CHECKPOINT_DIR}.old"):
+            state = read_checkpoint(candidate)
+            if state is not None and state.get("fingerprint") == wanted:
+                return candidate
+    return None
+
+
+def _peak_rss_mb() -> float:
+    # Peak resident memory of this worker process (a fresh process per run); Linux reports KiB, macOS bytes.
+    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    return peak / (2**20 if sys.platform == "darwin" else 2**10)
+
+
 def train_and_evaluate(spec: RunSpec) -> dict[str, Any]:
     """
     One run, in a worker process: rl-zoo3 builds the envs and the model from the config; train, evaluate, save.
 
-    Output of the zoo and of training goes to ``<out>/logs/<algo>-seed<k>.log``. Errors do not escape: the run is
-    reported as ``failed`` with a one-line message (the traceback is in the log).
+    Output of the zoo and of training goes to ``<out>/logs/<algo>-seed<k>.log`` (appended to when the run continues
+    from a checkpoint). Errors do not escape: the run is reported as ``failed`` with a one-line message (the
+    traceback is in the log).
 
-    :param spec: The run.
+    :param spec: The run (``spec.resume``: the checkpoint to continue from).
     :return: The run's record (see ``results.json`` in the compare guide).
     """
     started = time.perf_counter()
@@ -406,23 +621,37 @@ def train_and_evaluate(spec: RunSpec) -> dict[str, Any]:
     record: dict[str, Any] = {"algo": spec.algo, "seed": spec.seed, "status": "failed", "evaluations": []}
     log_path = Path(spec.out_dir) / "logs" / f"{spec.algo}-seed{spec.seed}.log"
     log_path.parent.mkdir(parents=True, exist_ok=True)
-    with open(log_path, "w", buffering=1) as log, contextlib.redirect_stdout(log), contextlib.redirect_stderr(log):
+    mode = "a" if spec.resume else "w"
+    with open(log_path, mode, buffering=1) as log, contextlib.redirect_stdout(log), contextlib.redirect_stderr(log):
         try:
-            record.update(_train_and_evaluate(spec))
+            record.update(_train_and_evaluate(spec, started))
             record["status"] = "done"
         except Exception as error:
             traceback.print_exc()
             message = str(error).strip().splitlines()[0] if str(error).strip() else ""
             record["error"] = f"{type(error).__name__}: {message} (see {log_path})"
-    record["wall_s"] = time.perf_counter() - started
-    # Peak resident memory of this worker process (a fresh process per run); Linux reports KiB, macOS bytes.
-    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
-    record["peak_rss_mb"] = peak / (2**20 if sys.platform == "darwin" else 2**10)
+    # A continued run counts its time and memory up to the checkpoint too.
+    record["wall_s"] = time.perf_counter() - started + record.pop("prior_wall_s", 0.0)
+    record["peak_rss_mb"] = max(_peak_rss_mb(), record.pop("prior_peak_rss_mb", 0.0))
     record["log"] = str(log_path)
     return record
 
 
-def _train_and_evaluate(spec: RunSpec) -> dict[str, Any]:
+def _continue_csv(logger: Any, earlier: Path) -> None:
+    # SB3's CSV writer truncates its file: give it the checkpoint's rows and header keys, so that it appends.
+    from stable_baselines3.common.logger import CSVOutputFormat
+
+    text = earlier.read_text() if earlier.is_file() else ""
+    if not text:
+        return
+    for output in logger.output_formats:
+        if isinstance(output, CSVOutputFormat):
+            output.keys = text.splitlines()[0].split(output.separator)
+            output.file.write(text)
+            output.file.flush()
+
+
+def _train_and_evaluate(spec: RunSpec, started: float) -> dict[str, Any]:
     import rl_zoo3.import_envs  # noqa: F401
     import torch as th
     from rl_zoo3.exp_manager import ExperimentManager
@@ -433,6 +662,10 @@ def _train_and_evaluate(spec: RunSpec) -> dict[str, Any]:
 
     th.set_num_threads(spec.threads)
     register_zoo()
+    checkpoint = Path(spec.resume) if spec.resume else None
+    prior = read_checkpoint(checkpoint) if checkpoint is not None else None
+    if checkpoint is not None and prior is None:
+        raise RuntimeError(f"checkpoint {checkpoint} is incomplete")
     args = _zoo_args(spec)
     manager = ExperimentManager(
         args,
@@ -446,13 +679,28 @@ def _train_and_evaluate(spec: RunSpec) -> dict[str, Any]:
         log_interval=-1,  # the algorithm's default
         verbose=0,
         config=spec.config,
+        # The zoo's own continue-training path: Algo.load(path, env=...) and the VecNormalize statistics beside it.
+        trained_agent=str(checkpoint / "model.zip") if checkpoint is not None else "",
     )
+    if checkpoint is not None and prior is not None:
+        print(f"resuming from {checkpoint} at {prior['env_steps']:,} env-steps")
+        # The run goes on in its own folder, the monitor files cut back to the checkpoint and appended to.
+        run_dir = checkpoint.parent
+        manager.save_path, manager.params_path = str(run_dir), str(run_dir / str(manager.env_name))
+        for name, size in prior.get("monitor_sizes", {}).items():
+            if (run_dir / name).is_file() and (run_dir / name).stat().st_size > size:
+                with open(run_dir / name, "r+b") as f:
+                    f.truncate(size)
+        manager.monitor_kwargs = {**manager.monitor_kwargs, "override_existing": False}
     model, _ = manager.setup_experiment()
     # SB3's own logger as a CSV in the run folder: every train/ diagnostic, one row per update.
     from stable_baselines3.common.logger import configure
 
     Path(manager.save_path).mkdir(parents=True, exist_ok=True)
-    model.set_logger(configure(manager.save_path, ["csv"]))
+    logger = configure(manager.save_path, ["csv"])
+    if checkpoint is not None:
+        _continue_csv(logger, checkpoint / "progress.csv")
+    model.set_logger(logger)
     if spec.command:  # rl-zoo3 wrote this worker's spawn line; the user ran the compare command
         (Path(manager.params_path) / "command.txt").write_text(spec.command + "\n")
     eval_kwargs = dict(manager.env_kwargs)
@@ -461,12 +709,44 @@ def _train_and_evaluate(spec: RunSpec) -> dict[str, Any]:
     manager.eval_env_kwargs = eval_kwargs
     eval_env = manager.create_envs(spec.n_eval_envs, eval_env=True)
     trial = eval_env.env_is_wrapped(TrialWrapper)[0]
-    callback = make_eval_callback(spec, eval_env, trial, log_path=manager.save_path)
+    before = prior or {}
+    resumed_from = [*before.get("resumed_from", []), before["env_steps"]] if prior else []
+    kill_after = os.environ.get(KILL_AFTER_EVALS_ENV)
+
+    def save(callback: Any) -> None:
+        now = time.perf_counter()
+        state = {
+            "fingerprint": run_fingerprint(spec),
+            "env_steps": int(model.num_timesteps),
+            "evaluations": callback.evaluations,
+            "npz": callback.npz,
+            "train_s": before.get("train_s", 0.0) + now - learn_start - callback.eval_seconds,
+            "eval_s": before.get("eval_s", 0.0) + callback.eval_seconds,
+            "wall_s": before.get("wall_s", 0.0) + now - started,
+            "peak_rss_mb": max(_peak_rss_mb(), before.get("peak_rss_mb", 0.0)),
+            "resumed_from": resumed_from,
+        }
+        save_checkpoint(Path(manager.save_path), str(manager.env_name), model, state)
+        if kill_after is not None and len(callback.evaluations) == int(kill_after):
+            sys.stdout.flush()
+            os.kill(os.getpid(), getattr(signal, "SIGKILL", signal.SIGTERM))
+
+    callback = make_eval_callback(spec, eval_env, trial, log_path=manager.save_path, on_evaluation=save)
+    if prior is not None:
+        callback.restore(prior)
     manager.callbacks.append(callback)
 
     learn_start = time.perf_counter()
-    manager.learn(model)
-    train_s = time.perf_counter() - learn_start - callback.eval_seconds
+    if prior is None:
+        manager.learn(model)
+    else:
+        # ExperimentManager.learn restarts the step counter: a continued run keeps it, and so its schedules and logger.
+        try:
+            remaining = max(spec.timesteps - int(model.num_timesteps), 0)
+            model.learn(remaining, callback=manager.callbacks, reset_num_timesteps=False)
+        finally:
+            model.env.close()
+    train_s = before.get("train_s", 0.0) + time.perf_counter() - learn_start - callback.eval_seconds
     callback.evaluate_now()  # the final evaluation
     manager.save_trained_model(model)
 
@@ -481,14 +761,19 @@ def _train_and_evaluate(spec: RunSpec) -> dict[str, Any]:
             entry["error"] = str(error)
         streaming.append(entry)
     eval_env.close()
+    for suffix in ("", ".new", ".old"):  # the final model is saved: the checkpoint is spent
+        shutil.rmtree(Path(manager.save_path) / f"{CHECKPOINT_DIR}{suffix}", ignore_errors=True)
     return {
         "evaluations": callback.evaluations,
         "streaming": streaming,
         "env_steps": int(model.num_timesteps),
         "train_s": train_s,
-        "eval_s": callback.eval_seconds,
+        "eval_s": before.get("eval_s", 0.0) + callback.eval_seconds,
         "env_steps_per_s": model.num_timesteps / max(train_s, 1e-9),
         "run_dir": manager.save_path,
+        **({"resumed_from": resumed_from} if resumed_from else {}),
+        "prior_wall_s": before.get("wall_s", 0.0),
+        "prior_peak_rss_mb": before.get("peak_rss_mb", 0.0),
     }
 
 
@@ -788,7 +1073,7 @@ CSV_COLUMNS = ("algo", "seed", "kind", "window", "env_steps", "return_mean", "re
 
 def write_outputs(out: Path, meta: dict[str, Any], runs: list[dict[str, Any]], summary: dict[str, Any]) -> list[Path]:
     """
-    Write ``results.json``, ``results.csv`` and the PNG figures into ``out``.
+    Write ``results.json``, ``results.csv``, the PNG figures and the ``evaluations/`` folder into ``out``.
 
     :param out: The output folder.
     :param meta: The comparison's settings and machine (the JSON's top-level keys).
@@ -810,7 +1095,38 @@ def write_outputs(out: Path, meta: dict[str, Any], runs: list[dict[str, Any]], s
                     writer.writerow({**row, **_csv_values({**e, "env_steps": run["env_steps"]})})
     from sb3_memo import compare_plots
 
-    return [out / "results.json", out / "results.csv", *compare_plots.plot_all(out, meta, runs)]
+    layout = write_evaluations_layout(out / "evaluations", meta["env"], runs)
+    return [out / "results.json", out / "results.csv", *compare_plots.plot_all(out, meta, runs), *layout]
+
+
+def write_evaluations_layout(folder: Path, env_id: str, runs: list[dict[str, Any]]) -> list[Path]:
+    """
+    Copy the finished runs' ``evaluations.npz`` into the layout that rl-zoo3's ``all_plots`` reads.
+
+    ``all_plots -f DIR`` takes every ``DIR/<algo>/<name>_<k>/evaluations.npz`` as a run of ``algo``, where ``name``
+    contains its ``-e`` argument. The zoo layout of compare has one folder per seed (``zoo/seed<k>/``), which it would
+    take as separate experiments; here they are together, as ``<folder>/<algo>/<env name>_<seed>/``, with the env
+    name as the zoo writes it (``sb3_memo/TMaze50-v0`` is ``sb3_memo-TMaze50-v0``). The folder is rebuilt each time,
+    so it holds exactly the finished runs.
+
+    :param folder: The folder to (re)build.
+    :param env_id: The env id.
+    :param runs: Run records (``run_dir`` of the finished ones).
+    :return: The files written.
+    """
+    from huggingface_sb3 import EnvironmentName
+
+    shutil.rmtree(folder, ignore_errors=True)
+    written = []
+    for run in runs:
+        source = Path(run.get("run_dir", "")) / "evaluations.npz"
+        if run["status"] != "done" or not source.is_file():
+            continue
+        target = folder / run["algo"] / f"{EnvironmentName(env_id)}_{run['seed']}" / "evaluations.npz"
+        target.parent.mkdir(parents=True)
+        shutil.copyfile(source, target)
+        written.append(target)
+    return written
 
 
 def _csv_values(evaluation: dict[str, Any]) -> dict[str, Any]:
@@ -835,7 +1151,8 @@ def finished_runs(out: Path, meta: dict[str, Any]) -> list[dict[str, Any]]:
     The finished runs of an earlier comparison in ``out`` that this one would repeat exactly.
 
     A run is kept when the earlier comparison had the same env, budget, evaluation settings and ``--params``,
-    and the run's status is ``done``; runs that failed or were interrupted are run again.
+    and the run's status is ``done``; runs that failed or were interrupted are run again (from their checkpoint, see
+    :func:`find_checkpoint`).
 
     :param out: The output folder of the earlier comparison.
     :param meta: This comparison's metadata (see ``results.json``).
@@ -850,6 +1167,28 @@ def finished_runs(out: Path, meta: dict[str, Any]) -> list[dict[str, Any]]:
         return []
     wanted = {(algo, seed) for algo in meta["algos"] for seed in range(meta["seeds"])}
     return [r for r in earlier.get("runs", []) if r.get("status") == "done" and (r["algo"], r["seed"]) in wanted]
+
+
+def write_default_configs(out: Path, specs: list[RunSpec]) -> None:
+    """
+    Write the matched default entries as ``<out>/configs/<algo>.yml`` and point their runs at them.
+
+    rl-zoo3 reads a run's hyperparameters from a config file; the file keeps, beside the results, what the
+    algorithms that had no entry got.
+
+    :param out: The output folder.
+    :param specs: The runs; those with ``matched_default`` get their ``config`` replaced.
+    """
+    import yaml
+
+    for spec in specs:
+        if spec.matched_default:
+            path = out / "configs" / f"{spec.algo}.yml"
+            if not path.is_file() or yaml.safe_load(path.read_text()) != {spec.env_id: spec.entry}:
+                path.parent.mkdir(parents=True, exist_ok=True)
+                text = f"# The matched default pair of sb3-memo compare (no entry in {Path(spec.config).name}).\n"
+                path.write_text(text + yaml.safe_dump({spec.env_id: spec.entry}, sort_keys=False))
+            spec.config = str(path)
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -873,7 +1212,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--resume",
         action="store_true",
-        help="with --out of an earlier compare: keep its finished runs (same env, budget and --params) and run the rest",
+        help="with --out of an earlier compare: keep its finished runs (same env, budget and --params), continue the "
+        "unfinished ones from their checkpoints and run the rest",
     )
     parser.add_argument("--jobs", type=int, default=2, help="runs in parallel, one process each (default 2)")
     parser.add_argument("--threads", type=int, default=None, help="torch threads per run (default: cores / jobs)")
@@ -890,6 +1230,20 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--params", type=str, nargs="+", action=StoreDict, help="override hyperparameters of every algo (k:v)")
     parser.add_argument("--out", default=None, help="output folder (default: runs/compare/<env>-<time>)")
     parser.set_defaults(handler=main)
+
+
+def _announce_defaults(console: Any, specs: list[RunSpec], algos: Sequence[str], env_id: str) -> list[str]:
+    # One line per algo on the matched default pair; a note when other algos keep unmatched entries of their own.
+    defaulted = [algo for algo in algos if any(s.algo == algo and s.matched_default for s in specs)]
+    for algo in defaulted:
+        console.print(describe_default(algo, next(s.config for s in specs if s.algo == algo), env_id))
+    others = [algo for algo in algos if algo not in defaulted]
+    if defaulted and others:
+        console.print(
+            f"[yellow]note[/yellow]: {', '.join(others)} use their own entries, not matched to the default pair of "
+            f"{', '.join(defaulted)}"
+        )
+    return defaulted
 
 
 def main(args: argparse.Namespace) -> int:
@@ -918,6 +1272,8 @@ def main(args: argparse.Namespace) -> int:
         return 2
 
     out = Path(args.out)
+    defaulted = _announce_defaults(console, specs, args.algos, args.env)
+    write_default_configs(out, specs)
     jobs = min(args.jobs, len(specs))
     threshold = args.threshold if args.threshold is not None else DEFAULT_THRESHOLDS.get(args.env)
     meta = {
@@ -935,6 +1291,8 @@ def main(args: argparse.Namespace) -> int:
         "threshold": threshold,
         "checkpoints": list(CHECKPOINTS),
         "configs": {spec.algo: spec.config for spec in specs},
+        "entries": {spec.algo: spec.entry for spec in specs},
+        "matched_default": defaulted,
         "machine": machine_info(jobs, specs[0].threads),
         "started": dt.datetime.now().isoformat(timespec="seconds"),
     }
@@ -952,6 +1310,12 @@ def main(args: argparse.Namespace) -> int:
     if kept:
         console.print(f"resuming: {len(kept)} finished run(s) kept from {out / 'results.json'}")
     todo = [spec for spec in specs if (spec.algo, spec.seed) not in {(r["algo"], r["seed"]) for r in kept}]
+    for spec in todo if getattr(args, "resume", False) else []:
+        checkpoint = find_checkpoint(spec)
+        if checkpoint is not None:
+            spec.resume = str(checkpoint)
+            steps = (read_checkpoint(checkpoint) or {}).get("env_steps", 0)
+            console.print(f"resuming: {spec.key} continues from its checkpoint at {steps:,} env-steps ({checkpoint})")
     order = {(spec.algo, spec.seed): k for k, spec in enumerate(specs)}
 
     def merged(new_runs: list[dict[str, Any]]) -> list[dict[str, Any]]:
@@ -979,13 +1343,20 @@ def main(args: argparse.Namespace) -> int:
 __all__ = [
     "CHECKPOINTS",
     "DEFAULT_THRESHOLDS",
+    "MATCHED_DEFAULT",
+    "MATCHED_DEFAULT_ALGOS",
     "CompareError",
     "RunSpec",
     "add_arguments",
     "evaluate",
+    "find_checkpoint",
     "main",
+    "matched_default_entry",
     "plan_runs",
+    "run_fingerprint",
+    "save_checkpoint",
     "summarize",
     "train_and_evaluate",
+    "write_evaluations_layout",
     "write_outputs",
 ]

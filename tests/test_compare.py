@@ -1,13 +1,21 @@
-"""``sb3-memo compare``: outputs of tiny comparisons, summaries, and one-line errors for bad input."""
+"""``sb3-memo compare``: outputs of tiny comparisons, summaries, resuming, rl-zoo3's plots, and bad input."""
 
 from __future__ import annotations
 
+import contextlib
 import csv
+import importlib.util
+import io
 import json
+import os
+import pickle
+import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
+import yaml
 
 from sb3_memo import cli, compare
 
@@ -149,10 +157,10 @@ def test_bad_input_is_one_line_without_a_traceback(conf_dir, tmp_path, capsys, a
     assert not (tmp_path / "out").exists()
 
 
-def test_missing_bundled_entry_names_the_bundled_file(capsys):
-    assert run_compare("--env", "CartPole-v1", "--algos", "memo_ppo") == 2
+def test_missing_entry_of_an_algo_without_a_default_pair_names_its_file(capsys):
+    assert run_compare("--env", "sb3_memo/TMaze-v0", "--algos", "memo_ppo", "dqn") == 2
     err = capsys.readouterr().err
-    assert f"{compare.CONFIG_DIR / 'memo_ppo.yml'} has no entry 'CartPole-v1'" in err
+    assert "dqn.yml has no entry 'sb3_memo/TMaze-v0'" in err and "the matched default pair covers memo_ppo" in err
 
 
 def test_resume_keeps_finished_runs_and_runs_the_rest(conf_dir, tmp_path):
@@ -182,3 +190,171 @@ def test_smoke_is_a_few_thousand_steps(conf_dir, tmp_path):
 def test_resume_needs_out(capsys):
     assert run_compare("--env", "sb3_memo/TMaze50-v0", "--resume") == 2
     assert "--resume needs --out" in capsys.readouterr().err
+
+
+# ------------------------------------------------------------------ resuming from a checkpoint
+NORMALIZED = TINY_CONFIGS["memo_ppo"].replace(
+    "    policy: MlpPolicy\n", "    policy: MlpPolicy\n    normalize: \"{'norm_obs': True, 'norm_reward': False}\"\n", 1
+)
+
+
+def test_resume_continues_an_unfinished_run_from_its_checkpoint(tmp_path, monkeypatch):
+    conf = tmp_path / "configs"
+    conf.mkdir()
+    (conf / "memo_ppo.yml").write_text(NORMALIZED)
+    out = tmp_path / "out"
+    common = ("--env", "sb3_memo/TMaze50-v0", "--algos", "memo_ppo", "--seeds", "1", "--timesteps", "256")
+    common += ("--n-evals", "4", "--eval-episodes", "2", "--conf-dir", str(conf), "--out", str(out))
+    run_dir = out / "zoo" / "seed0" / "memo_ppo" / "sb3_memo-TMaze50-v0_1"
+
+    # The run's process dies right after the checkpoint of its 2nd evaluation (at 128 of 256 env-steps).
+    monkeypatch.setenv(compare.KILL_AFTER_EVALS_ENV, "2")
+    assert run_compare(*common) == 1
+    killed = json.loads((out / "results.json").read_text())["runs"][0]
+    assert killed["status"] == "failed" and "exited with code -9" in killed["error"]
+    state = compare.read_checkpoint(run_dir / "checkpoint")
+    assert state["env_steps"] == 128 and [e["env_steps"] for e in state["evaluations"]] == [64, 128]
+    before = dict(np.load(run_dir / "evaluations.npz"))
+
+    monkeypatch.delenv(compare.KILL_AFTER_EVALS_ENV)
+    assert run_compare(*common, "--resume") == 0
+    run = json.loads((out / "results.json").read_text())["runs"][0]
+    assert run["status"] == "done" and run["resumed_from"] == [128] and run["env_steps"] == 256
+    assert [e["env_steps"] for e in run["evaluations"]] == [64, 128, 192, 256]
+    assert run["evaluations"][:2] == state["evaluations"]  # kept, not re-run
+    assert run["train_s"] > state["train_s"] and run["wall_s"] > state["wall_s"]  # both segments counted
+    after = np.load(run_dir / "evaluations.npz")
+    assert list(after["timesteps"]) == [64, 128, 192, 256]
+    np.testing.assert_array_equal(after["results"][:2], before["results"])
+    # The step counter and the logger went on from 128: the update at 64, then those at 192 and 256.
+    with open(run_dir / "progress.csv") as f:
+        assert [int(row["time/total_timesteps"]) for row in csv.DictReader(f)] == [64, 192, 256]
+    # VecNormalize went on from the checkpoint's statistics: they count every training step of both segments.
+    with open(run_dir / "sb3_memo-TMaze50-v0" / "vecnormalize.pkl", "rb") as f:
+        assert pickle.load(f).obs_rms.count >= 256
+    for monitor in run_dir.glob("*.monitor.csv"):
+        assert monitor.read_text().count('"t_start"') == 1  # appended to, not started again
+    assert [p.name for p in run_dir.parent.iterdir()] == [run_dir.name]  # the same run folder, no new one
+    assert not (run_dir / "checkpoint").exists()  # spent once the run is done
+    assert f"resuming from {run_dir / 'checkpoint'} at 128 env-steps" in Path(run["log"]).read_text()
+
+
+def fake_checkpoint(folder: Path, spec: compare.RunSpec, model: bool = True) -> Path:
+    folder.mkdir(parents=True)
+    (folder / "state.json").write_text(json.dumps({"fingerprint": compare.run_fingerprint(spec), "env_steps": 64}))
+    if model:
+        (folder / "model.zip").write_bytes(b"")
+    return folder
+
+
+def test_a_checkpoint_is_continued_only_with_the_settings_it_was_saved_with(tmp_path):
+    spec = compare.RunSpec(
+        algo="memo_ppo",
+        env_id="sb3_memo/TMaze50-v0",
+        seed=0,
+        config="memo_ppo.yml",
+        timesteps=256,
+        n_evals=4,
+        eval_episodes=2,
+        n_eval_envs=2,
+        eval_trial_steps=None,
+        stream_windows=[],
+        hyperparams={},
+        out_dir=str(tmp_path),
+        threads=1,
+        entry={"n_envs": 2, "n_steps": 32},
+    )
+    runs = tmp_path / "zoo" / "seed0" / "memo_ppo"
+    assert compare.find_checkpoint(spec) is None
+    fake_checkpoint(runs / "sb3_memo-TMaze50-v0_1" / "checkpoint", spec, model=False)  # incomplete: no model
+    assert compare.find_checkpoint(spec) is None
+    older = fake_checkpoint(runs / "sb3_memo-TMaze50-v0_2" / "checkpoint.old", spec)  # a save died between renames
+    assert compare.find_checkpoint(spec) == older
+    newest = fake_checkpoint(runs / "sb3_memo-TMaze50-v0_10" / "checkpoint", spec)
+    assert compare.find_checkpoint(spec) == newest
+    for other in ({"timesteps": 512}, {"eval_episodes": 4}, {"hyperparams": {"n_epochs": 2}}, {"entry": {"n_envs": 4}}):
+        assert compare.find_checkpoint(compare.RunSpec(**{**spec.__dict__, **other})) is None
+
+
+# ------------------------------------------------------------------ the matched default pair, and rl-zoo3's plots
+@pytest.fixture(scope="module")
+def no_entry_compare(tmp_path_factory) -> tuple[Path, int, str]:
+    """A comparison on an env without bundled entries (sb3_memo/TMaze-v0), 2 seeds, one update per run."""
+    out = tmp_path_factory.mktemp("no_entry") / "out"
+    printed = io.StringIO()
+    with contextlib.redirect_stdout(printed):
+        status = run_compare(
+            *("--env", "sb3_memo/TMaze-v0", "--algos", "memo_ppo", "ppo_lstm", "--seeds", "2", "--timesteps", "1024"),
+            *("--n-evals", "2", "--eval-episodes", "2", "--params", "n_epochs:1", "--out", str(out)),
+        )
+    return out, status, printed.getvalue()
+
+
+def test_an_env_without_entries_gets_the_matched_default_pair(no_entry_compare):
+    out, status, printed = no_entry_compare
+    assert status == 0
+    assert "no entry for sb3_memo/TMaze-v0 in memo_ppo.yml: using the matched default pair" in printed
+    assert "no entry for sb3_memo/TMaze-v0 in ppo_lstm.yml: using the matched default pair" in printed
+    results = json.loads((out / "results.json").read_text())
+    assert results["matched_default"] == ["memo_ppo", "ppo_lstm"] and results["timesteps"] == 1024
+    assert results["entries"]["memo_ppo"] == {**compare.MATCHED_DEFAULT, "policy": "MlpPolicy"}
+    assert results["entries"]["ppo_lstm"] == {**compare.MATCHED_DEFAULT, "policy": "MlpLstmPolicy"}
+    assert all(run["status"] == "done" for run in results["runs"]) and len(results["runs"]) == 4
+    # What rl-zoo3 trained with, per run: the same PPO settings (with --params on top), each algo's own network.
+    used = {}
+    for run in results["runs"]:
+        # rl-zoo3 saves the hyperparameters as an OrderedDict with yaml.dump, hence the loader for Python tags.
+        config = (Path(run["run_dir"]) / "sb3_memo-TMaze-v0" / "config.yml").read_text()
+        used[(run["algo"], run["seed"])] = dict(yaml.load(config, Loader=yaml.UnsafeLoader))
+    policies = {key: config.pop("policy") for key, config in used.items()}
+    assert policies == {(a, s): p for a, p in (("memo_ppo", "MlpPolicy"), ("ppo_lstm", "MlpLstmPolicy")) for s in (0, 1)}
+    memo = used[("memo_ppo", 0)]
+    assert all(config == memo for config in used.values())
+    assert memo["n_epochs"] == 1 and memo["n_envs"] == 8 and "policy_kwargs" not in memo
+
+
+def test_variants_and_observation_spaces_pick_the_default_pair_policy():
+    from gymnasium import spaces
+
+    box, image = spaces.Box(-1, 1, (3,)), spaces.Box(0, 255, (3, 32, 32), dtype=np.uint8)
+    assert compare.matched_default_entry("memo_fct", box)["policy_kwargs"] == "dict(memory_kwargs=dict(variant='fct'))"
+    assert compare.matched_default_entry("memo_rmt", box)["policy_kwargs"] == "dict(memory_kwargs=dict(variant='rmt'))"
+    assert compare.matched_default_entry("ppo_lstm", image)["policy"] == "CnnLstmPolicy"
+    assert compare.matched_default_entry("memo_ppo", spaces.Dict({"x": box}))["policy"] == "MultiInputPolicy"
+
+
+def rl_zoo_plot(script: str, *args: str, cwd: Path) -> subprocess.CompletedProcess:
+    env = {**os.environ, "MPLBACKEND": "Agg"}
+    command = [sys.executable, "-m", f"rl_zoo3.plots.{script}", *args]
+    return subprocess.run(command, cwd=cwd, env=env, capture_output=True, text=True, timeout=300)
+
+
+def test_rl_zoo_plot_scripts_read_the_evaluations_folder(no_entry_compare, tmp_path):
+    pytest.importorskip("seaborn", reason="rl-zoo3's plots need its 'plots' extra")
+    pytest.importorskip("scipy", reason="rl-zoo3's plots need its 'plots' extra")
+    out, status, _ = no_entry_compare
+    assert status == 0
+    assert sorted(str(p.relative_to(out)) for p in (out / "evaluations").rglob("*.npz")) == [
+        f"evaluations/{algo}/sb3_memo-TMaze-v0_{seed}/evaluations.npz" for algo in ("memo_ppo", "ppo_lstm") for seed in (0, 1)
+    ]
+    gathered = rl_zoo_plot(
+        "all_plots",
+        *("-a", "memo_ppo", "ppo_lstm", "-e", "sb3_memo-TMaze-v0", "-f", str(out / "evaluations"), "-l", "compare"),
+        *("-o", "gathered", "--no-display"),
+        cwd=tmp_path,
+    )
+    assert gathered.returncode == 0, gathered.stderr
+    with open(tmp_path / "gathered.pkl", "rb") as f:
+        curves = pickle.load(f)["sb3_memo-TMaze-v0"]
+    assert set(curves) == {"MEMO_PPO-compare", "PPO_LSTM-compare"}
+    for curve in curves.values():
+        assert list(curve["timesteps"]) == [512, 1024] and len(curve["last_evals"]) == 2  # both seeds, both evaluations
+
+    rliable = ["--rliable", "--versus", "--iqm"] if importlib.util.find_spec("rliable") else []
+    final = rl_zoo_plot(
+        "plot_from_file", *("-i", "gathered.pkl", "-o", "final.png", "--format", "png", "--boxplot"), *rliable, cwd=tmp_path
+    )
+    assert final.returncode == 0, final.stderr
+    assert is_png(tmp_path / "final.png")
+    if rliable:
+        assert "Computing bootstrap CI" in final.stdout
