@@ -94,7 +94,7 @@ sb3_memo/TMaze1000-v0:
 # As memo_ppo.yml's sb3_memo/DarkKeyToDoorTrial-v0 entry, with variant 'fct'. Not tuned yet.
 sb3_memo/DarkKeyToDoorTrial-v0:
   n_envs: 8
-  n_timesteps: !!float 2e6
+  n_timesteps: !!float 1e6
   policy: 'MlpPolicy'
   n_steps: 1024
   batch_size: 1024
@@ -104,7 +104,6 @@ sb3_memo/DarkKeyToDoorTrial-v0:
   ent_coef: 0.01
   learning_rate: !!float 3e-4
   clip_range: 0.2
-  train_prefix: state
   policy_kwargs: "dict(ortho_init=False, activation_fn=nn.ReLU, net_arch=dict(pi=[64], vf=[64]),
                        memory_kwargs=dict(variant='fct', d_model=64, n_layers=2, n_heads=4, d_ff=128, l_seg=64, l_sum=8))"
 

@@ -135,12 +135,12 @@ sb3_memo/TMaze1000-v0:
                        memory_kwargs=dict(variant='memo', d_model=64, n_layers=1, n_heads=4, d_ff=128, l_seg=64, l_sum=4))"
 
 # Dark-Key-To-Door in 500-step trials (the paper's key-door task; the paper trains with AMAGO for ~40M steps,
-# l_seg 256 / l_sum 32 at 4 layers). Not tuned yet; CPU-sized: 2 layers, l_seg 64, l_sum 8 (8x compression, as
-# the paper), train_prefix "state" with rows of up to 1024 steps. Budget 2e6 steps (estimate);
-# speed here: 842 env-steps/s, so ~40 min (estimate).
+# l_seg 256 / l_sum 32 at 4 layers). CPU-sized: 2 layers, l_seg 64, l_sum 8 (8x compression, as the paper), the
+# default recipe (train_prefix "window") with rows of up to 1024 steps. Budget 1e6 steps (the issue's target budget).
+# Measured results and run times: docs/guide/learning.md, "Dark-Key-To-Door".
 sb3_memo/DarkKeyToDoorTrial-v0:
   n_envs: 8
-  n_timesteps: !!float 2e6
+  n_timesteps: !!float 1e6
   policy: 'MlpPolicy'
   n_steps: 1024
   batch_size: 1024
@@ -150,7 +150,6 @@ sb3_memo/DarkKeyToDoorTrial-v0:
   ent_coef: 0.01
   learning_rate: !!float 3e-4
   clip_range: 0.2
-  train_prefix: state
   policy_kwargs: "dict(ortho_init=False, activation_fn=nn.ReLU, net_arch=dict(pi=[64], vf=[64]),
                        memory_kwargs=dict(variant='memo', d_model=64, n_layers=2, n_heads=4, d_ff=128, l_seg=64, l_sum=8))"
 

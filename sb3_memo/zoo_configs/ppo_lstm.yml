@@ -102,10 +102,10 @@ sb3_memo/TMaze1000-v0:
 
 # Dark-Key-To-Door in 500-step trials (the paper's key-door task; the paper trains with AMAGO for ~40M steps).
 # Not tuned yet; starting point: the zoo's recurrent recipe with n_steps = batch_size = 1024 >= 2 x 500.
-# Budget 2e6 steps (estimate); speed here: 197 env-steps/s, so ~2.8 h (estimate).
+# Budget 1e6 steps (the issue's target budget). Measured: docs/guide/learning.md, "Dark-Key-To-Door".
 sb3_memo/DarkKeyToDoorTrial-v0:
   n_envs: 8
-  n_timesteps: !!float 2e6
+  n_timesteps: !!float 1e6
   policy: 'MlpLstmPolicy'
   n_steps: 1024
   batch_size: 1024
