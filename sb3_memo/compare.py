@@ -782,8 +782,8 @@ def run_all(specs: list[RunSpec], jobs: int, on_result: Any, console: Any) -> tu
     """
     Run ``specs`` in up to ``jobs`` spawned processes (a fresh process per run) under a rich live view.
 
-    A run whose process dies without a result (killed, out of memory) is recorded as ``failed``; Ctrl-C terminates
-    the running processes and records the unfinished runs as ``interrupted``.
+    A run whose process dies without a result (killed, out of memory) is recorded as ``failed``; Ctrl-C or a SIGTERM
+    terminates the running processes and records the unfinished runs as ``interrupted``.
 
     :param specs: The runs.
     :param jobs: Parallel processes.
@@ -816,6 +816,12 @@ def run_all(specs: list[RunSpec], jobs: int, on_result: Any, console: Any) -> tu
         bars.stop_task(tasks[spec.key])
         on_result([records[s.key] for s in specs if s.key in records])
 
+    def stop(signum: int, frame: Any) -> None:
+        raise KeyboardInterrupt
+
+    # A SIGTERM (a job scheduler, `kill`) must stop the runs too: only the parent gets it, and spawned workers
+    # would otherwise train on as orphans, writing into the folders a resumed comparison uses.
+    previous_sigterm = signal.signal(signal.SIGTERM, stop)
     try:
         with Live(Group(bars, _status_table(status)), console=console, refresh_per_second=4) as live:
             while waiting or running:
@@ -838,6 +844,8 @@ def run_all(specs: list[RunSpec], jobs: int, on_result: Any, console: Any) -> tu
             process.terminate()
         for _spec, process in running.values():
             process.join()
+    finally:
+        signal.signal(signal.SIGTERM, previous_sigterm)
     interrupted_record = {"status": "interrupted", "evaluations": []}
     ordered = [records.get(spec.key) or {"algo": spec.algo, "seed": spec.seed, **interrupted_record} for spec in specs]
     return ordered, interrupted

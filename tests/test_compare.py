@@ -358,3 +358,47 @@ def test_rl_zoo_plot_scripts_read_the_evaluations_folder(no_entry_compare, tmp_p
     assert is_png(tmp_path / "final.png")
     if rliable:
         assert "Computing bootstrap CI" in final.stdout
+
+
+def _children(pid: int) -> list[int]:
+    """Processes whose parent is ``pid`` (Linux's /proc)."""
+    found = []
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        with contextlib.suppress(OSError, ValueError, IndexError):
+            if int(stat.read_text().rsplit(")", 1)[1].split()[1]) == pid:
+                found.append(int(stat.parent.name))
+    return found
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    stat = Path(f"/proc/{pid}/stat")
+    return not (stat.is_file() and stat.read_text().rsplit(")", 1)[1].split()[0] == "Z")
+
+
+@pytest.mark.skipif(not Path("/proc/self/stat").is_file(), reason="reads the process table from /proc")
+def test_sigterm_stops_the_runs_and_records_them_as_interrupted(conf_dir, tmp_path):
+    """A scheduler's SIGTERM reaches only compare's own process: its workers must not train on as orphans."""
+    import time
+
+    out = tmp_path / "out"
+    args = ["--env", "sb3_memo/TMaze50-v0", "--algos", "memo_ppo", "--seeds", "2", "--jobs", "2", "--threads", "1"]
+    args += ["--timesteps", "1000000", "--conf-dir", str(conf_dir), "--out", str(out)]
+    parent = subprocess.Popen([sys.executable, "-m", "sb3_memo.cli", "compare", *args], stdout=subprocess.DEVNULL)
+    try:
+        deadline = time.monotonic() + 120
+        while len(list((out / "zoo").glob("seed*/memo_ppo/*"))) < 2 and time.monotonic() < deadline:
+            time.sleep(0.5)  # both workers are training once rl-zoo3 made their log folders
+        workers = _children(parent.pid)
+        assert len(workers) >= 2
+        parent.send_signal(subprocess.signal.SIGTERM)
+        assert parent.wait(timeout=60) == 130
+    finally:
+        parent.kill()
+    time.sleep(1)
+    assert not [pid for pid in workers if _alive(pid)]
+    runs = json.loads((out / "results.json").read_text())["runs"]
+    assert [r["status"] for r in runs] == ["interrupted", "interrupted"]
