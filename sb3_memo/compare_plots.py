@@ -2,7 +2,8 @@
 PNG figures of ``sb3-memo compare`` (matplotlib, no display needed).
 
 - ``learning_curves.png``: eval return (and success, where reported) against env-steps, mean ± std over seeds;
-- ``icl_curve.png`` (trial envs): return, success and SPL of the final models by episode index within the trial;
+- ``icl_curve.png`` (trial envs): return, success and SPL of the final models by episode index within the trial
+  (the indices that at least half of the evaluated trials reached);
 - ``streaming.png`` (with ``--stream-window``): the final models with full memory and with each window, as
   in-context-learning curves for trial envs, as bars otherwise.
 """
@@ -86,6 +87,20 @@ def _icl_axes(plt: Any, metrics: list[str], title: str) -> tuple[Any, Any]:
     return fig, axes[0]
 
 
+def _common_episodes(curve: dict[str, Any]) -> dict[str, Any]:
+    """
+    ``curve`` cut to the episode indices that at least half of its trials reached.
+
+    Later indices are reached only by the trials whose episodes were short, often one or two of them: their mean
+    is noise and would read as an in-context gain (or loss) that is not there.
+    """
+    counts = curve.get("n_trials")
+    if not counts:
+        return curve
+    keep = sum(1 for n in counts if n >= counts[0] / 2)
+    return {k: (v[:keep] if isinstance(v, list) else v) for k, v in curve.items()}
+
+
 def _icl_metrics(curves: list[dict[str, Any]]) -> list[str]:
     return [m for m in ICL_METRICS if any(m in c for c in curves)]
 
@@ -93,7 +108,7 @@ def _icl_metrics(curves: list[dict[str, Any]]) -> list[str]:
 def plot_icl(path: Path, meta: dict[str, Any], runs: list[dict[str, Any]]) -> Path | None:
     """The in-context-learning curve of the final models (trial envs only): metric by episode index."""
     finals = {algo: [r["evaluations"][-1].get("icl") for r in _done(runs, algo)] for algo in meta["algos"]}
-    finals = {algo: [c for c in curves if c] for algo, curves in finals.items()}
+    finals = {algo: [_common_episodes(c) for c in curves if c] for algo, curves in finals.items()}
     metrics = _icl_metrics([c for curves in finals.values() for c in curves])
     if not metrics:
         return None
@@ -123,10 +138,13 @@ def plot_streaming(path: Path, meta: dict[str, Any], runs: list[dict[str, Any]])
         fig, axes = _icl_axes(plt, metrics, f"{meta['env']}: streaming evaluation (KV window T)")
         for algo in algos:
             done = _done(runs, algo)
-            settings = [("full", [r["evaluations"][-1].get("icl") or {} for r in done])]
+            settings = [("full", [_common_episodes(r["evaluations"][-1].get("icl") or {}) for r in done])]
             for window in windows:
                 curves = [
-                    e.get("icl") or {} for r in done for e in r["streaming"] if e["window"] == window and "error" not in e
+                    _common_episodes(e.get("icl") or {})
+                    for r in done
+                    for e in r["streaming"]
+                    if e["window"] == window and "error" not in e
                 ]
                 settings.append((f"T={window}", curves))
             for label, curves in settings:
