@@ -2,8 +2,12 @@
 
 from __future__ import annotations
 
+import argparse
+
+import pytest
 from sb3_contrib import RecurrentPPO
 
+from sb3_memo.bench import throughput
 from sb3_memo.bench.throughput import Workload, bench_workload, time_learn_interleaved
 from sb3_memo.memo_ppo import MemoPPO
 
@@ -42,3 +46,25 @@ def test_bench_workload_rows(capsys):
     assert all(r["timesteps"] == 64 for r in rows)
     assert rows[2]["ratio"] == rows[2]["steps_per_s"] / rows[0]["steps_per_s"]
     assert "steps/s" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize(
+    "spec,recipe",
+    [
+        ("window", dict(train_prefix="window")),
+        ("window:2", dict(train_prefix="window", prefix_grad_segments=2)),
+        (
+            "state,old_policy=behaviour,seg_jitter=0.2",
+            dict(train_prefix="state", old_policy="behaviour", seg_jitter=0.2),
+        ),
+        ("window,shared_memory=False", dict(train_prefix="window", shared_memory=False)),
+    ],
+)
+def test_recipes_parse_to_memo_ppo_arguments(spec, recipe):
+    assert throughput.parse_recipe(spec) == recipe
+
+
+@pytest.mark.parametrize("spec", ["nope", "state:2", "window:x", "window,seg_jitter=a", "window,shared_memory=0"])
+def test_bad_recipes_name_the_choices(spec):
+    with pytest.raises(argparse.ArgumentTypeError, match="bad recipe"):
+        throughput.parse_recipe(spec)

@@ -42,11 +42,13 @@ def parse_recipe(spec: str) -> dict[str, Any]:
     A ``--prefix`` value as MemoPPO arguments.
 
     ``mode`` or ``mode:k`` (``window:4``, ``grad:2``: ``prefix_grad_segments=k``), optionally followed by
-    ``,old_policy=behaviour`` and ``,seg_jitter=0.2`` (the memory config's segment randomisation), e.g.
+    ``,old_policy=behaviour``, ``,seg_jitter=0.2`` (the memory config's segment randomisation) and
+    ``,shared_memory=False`` (the critic's own memory core, as RecurrentPPO's ``enable_critic_lstm=True``), e.g.
     ``state,old_policy=behaviour,seg_jitter=0.2`` for the recipe that was the default before.
 
     :param spec: The recipe.
-    :return: ``train_prefix``, and where given ``prefix_grad_segments``, ``old_policy`` and ``seg_jitter``.
+    :return: ``train_prefix``, and where given ``prefix_grad_segments``, ``old_policy``, ``seg_jitter`` and
+        ``shared_memory``.
     """
     head, *options = spec.split(",")
     mode, _, k = head.partition(":")
@@ -58,12 +60,14 @@ def parse_recipe(spec: str) -> dict[str, Any]:
             recipe["old_policy"] = value
         elif key == "seg_jitter" and value.replace(".", "", 1).isdigit():
             recipe["seg_jitter"] = float(value)
+        elif key == "shared_memory" and value in ("True", "False"):
+            recipe["shared_memory"] = value == "True"
         else:
             bad = True
     if bad:
         raise argparse.ArgumentTypeError(
             f"bad recipe {spec!r}: use one of {PREFIX_MODES}, or window:K / grad:K with K segments, then optionally "
-            "',old_policy=update|behaviour' and ',seg_jitter=X'"
+            "',old_policy=update|behaviour', ',seg_jitter=X' and ',shared_memory=True|False'"
         )
     return recipe
 
@@ -194,6 +198,8 @@ def _memo(work: Workload, recipe: dict[str, Any], seed: int) -> MemoPPO:
     policy_kwargs = dict(work.memo_kwargs)
     if "seg_jitter" in recipe:
         policy_kwargs["memory_kwargs"] = {**policy_kwargs["memory_kwargs"], "seg_jitter": recipe.pop("seg_jitter")}
+    if "shared_memory" in recipe:
+        policy_kwargs["shared_memory"] = recipe.pop("shared_memory")
     return MemoPPO("MlpPolicy", work.make_env(seed), seed=seed, policy_kwargs=policy_kwargs, **recipe, **work.ppo)
 
 
