@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import csv
+
 import gymnasium as gym
 import numpy as np
 import pytest
@@ -326,6 +328,27 @@ def test_memory_logging_and_tensorboard(tmp_path):
     for key in ("memory/attended_tokens", "memory/summaries_held", "memory/refresh_s", "memory/history_truncated_steps"):
         assert key in header
     assert any(tmp_path.glob("MemoPPO_1/events.out.tfevents*"))
+
+
+def test_update_logs_the_gradient_norm_of_each_module(tmp_path):
+    """With its own critic core, the critic's memory gets the value loss's gradient and the actor's does not."""
+    model = MemoPPO(
+        "MlpPolicy",
+        "CartPole-v1",
+        n_steps=32,
+        batch_size=32,
+        n_epochs=2,
+        seed=0,
+        vf_coef=0.0,
+        policy_kwargs={**tiny_kwargs(), "shared_memory": False},
+    )
+    model.set_logger(configure(str(tmp_path), ["csv"]))
+    model.learn(64)  # SB3 writes an update's train/ keys with the next rollout's
+    row = list(csv.DictReader((tmp_path / "progress.csv").open()))[-1]
+    norms = {k.removeprefix("train/grad_norm/"): float(v) for k, v in row.items() if k.startswith("train/grad_norm/")}
+    assert {"memory", "memory_in", "mlp_extractor", "action_net"} <= set(norms)
+    assert all(np.isfinite(v) for v in norms.values()) and norms["memory"] > 0
+    assert norms.get("critic_memory", 0.0) == 0.0  # vf_coef=0: nothing reaches the critic's own core
 
 
 @pytest.mark.parametrize(

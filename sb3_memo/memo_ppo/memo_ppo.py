@@ -399,13 +399,31 @@ class MemoPPO(RecurrentPPO):
             self.policy.fix_segment_lengths()
             if self.policy.memory_config.randomises_segments:
                 self._recompute_old_policy()  # otherwise the acting log-probs are already the update's
+        grad_norms: dict[str, list[float]] = {}
+        hook = self.policy.optimizer.register_step_pre_hook(lambda *_: self._note_grad_norms(grad_norms))
         try:
             super().train()
         finally:
+            hook.remove()
             self.policy.release_segment_lengths()
+        for group, norms in grad_norms.items():
+            self.logger.record(f"train/grad_norm/{group}", float(np.mean(norms)))
         self._advance_history()
         if self.refresh:
             self.refresh_memory()
+
+    def _note_grad_norms(self, grad_norms: dict[str, list[float]]) -> None:
+        """
+        Before each optimizer step (so after SB3's ``max_grad_norm`` clipping), the gradient norm of each module.
+
+        The memory core gets the gradients of the policy and (with a shared trunk) the value loss; a norm that
+        grows or vanishes there, against the heads', is what the update's ``train/grad_norm/<module>`` logs show.
+        """
+        for name, module in self.policy.named_children():
+            grads = [p.grad for p in module.parameters() if p.grad is not None]
+            if grads:
+                norm = th.linalg.vector_norm(th.stack([th.linalg.vector_norm(g) for g in grads])).item()
+                grad_norms.setdefault(name, []).append(norm)
 
     @property
     def window_segments(self) -> int:
