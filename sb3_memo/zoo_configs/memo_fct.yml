@@ -75,7 +75,7 @@ sb3_memo/TMaze200-v0:
   n_timesteps: !!float 5e5
   n_steps: 512
   batch_size: 512
-  policy_kwargs: "dict(ortho_init=False, activation_fn=nn.ReLU, net_arch=dict(pi=[64], vf=[64]),
+  policy_kwargs: "dict(ortho_init=False, activation_fn=nn.ReLU, shared_memory=False, net_arch=dict(pi=[64], vf=[64]),
                        memory_kwargs=dict(variant='fct', d_model=64, n_layers=1, n_heads=4, d_ff=128, l_seg=32, l_sum=4))"
 
 # As memo_ppo.yml's sb3_memo/TMaze1000-v0 entry, with variant 'fct'. Not tuned yet.

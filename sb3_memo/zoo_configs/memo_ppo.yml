@@ -103,10 +103,11 @@ sb3_memo/TMaze50-v0: &tmaze
                        memory_kwargs=dict(variant='memo', d_model=64, n_layers=1, n_heads=4, d_ff=128, l_seg=16, l_sum=2, seg_jitter=0.2))"
 
 # Corridor 200. As TMaze50 with n_steps = batch_size = 512, l_seg 32, l_sum 4 (6 summaries, 24 memory tokens
-# before the junction). `sb3-memo compare --env sb3_memo/TMaze200-v0 --algos memo_ppo --seeds 3` (5e5 steps,
-# 2026-12-16, 313-370 s per run with 2-5 runs sharing the 2 cores): eval 1.0 reached by all 3 seeds (at 125k,
-# 125k, 250k) and held; final evals 0.55, 1.0, 1.0 (seed 0 dipped at the very end). With the previous learning
-# rate, 3e-4, one seed of three learned (at 500k), with either recipe.
+# before the junction), lr 1e-3, the default recipe, and the critic's own memory core (shared_memory=False, as
+# RecurrentPPO's enable_critic_lstm=True). `sb3-memo compare --env sb3_memo/TMaze200-v0 --algos memo_ppo --seeds 3`
+# (5e5 steps, 2026-12-16, 963-1559 s per run with 2 other runs on the 2 cores): eval 1.0 reached at 250k, 187k,
+# 187k and held to the end; finals 1.0, 1.0, 1.0. With the shared trunk: 1.0 at 125k, 125k, 250k, finals 0.55,
+# 1.0, 1.0 (seed 0 fell back at the end). With lr 3e-4, one seed of three learned (at 500k).
 sb3_memo/TMaze200-v0:
   <<: *tmaze
   learning_rate: !!float 1e-3
@@ -115,7 +116,7 @@ sb3_memo/TMaze200-v0:
   n_timesteps: !!float 5e5
   n_steps: 512
   batch_size: 512
-  policy_kwargs: "dict(ortho_init=False, activation_fn=nn.ReLU, net_arch=dict(pi=[64], vf=[64]),
+  policy_kwargs: "dict(ortho_init=False, activation_fn=nn.ReLU, shared_memory=False, net_arch=dict(pi=[64], vf=[64]),
                        memory_kwargs=dict(variant='memo', d_model=64, n_layers=1, n_heads=4, d_ff=128, l_seg=32, l_sum=4))"
 
 # Corridor 1000. n_steps = batch_size = 2048, 4 envs, l_seg 64, l_sum 4 (15 summaries, 60 memory tokens at the
