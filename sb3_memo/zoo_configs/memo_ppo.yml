@@ -121,8 +121,8 @@ sb3_memo/TMaze200-v0:
 
 # Corridor 1000. n_steps = batch_size = 2048, 4 envs, l_seg 64, l_sum 4 (15 summaries, 60 memory tokens at the
 # junction, against 1000 for the full-context transformer). Budget 2e6 steps. `sb3-memo compare --env
-# sb3_memo/TMaze1000-v0 --algos memo_ppo --seeds 1` (2026-12-16, 2527 s, 817 env-steps/s with 2-4 other runs on
-# the 2 cores): seed 0 at chance until 1.5M, eval 1.0 at 1.75M and 2M. Seeds 1 and 2 not run.
+# sb3_memo/TMaze1000-v0 --algos memo_ppo --seeds 3` (2026-12-16, 2274-2519 s per run, 817-904 env-steps/s with
+# 2-3 runs on the 2 cores): eval 1.0 from 1.75M (seed 0) and from 1M (seed 2) to the end; seed 1 at chance.
 sb3_memo/TMaze1000-v0:
   <<: *tmaze
   learning_rate: !!float 1e-3
