@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import tempfile
+
 import gymnasium as gym
 import numpy as np
 import pytest
@@ -161,8 +163,11 @@ def _cartpole_no_vel_best_eval(seed: int) -> float:
             memory_kwargs=dict(d_model=64, n_layers=1, n_heads=4, d_ff=128, l_seg=16, l_sum=2, seg_jitter=0.2),
         ),
     )
-    evaluation = EvalCallback(eval_env, n_eval_episodes=10, eval_freq=10_000 // 8, deterministic=True, warn=False)
-    model.learn(100_000, callback=evaluation)
+    with tempfile.TemporaryDirectory() as log_path:  # EvalCallback keeps its history only with a log_path
+        evaluation = EvalCallback(
+            eval_env, n_eval_episodes=10, eval_freq=10_000 // 8, deterministic=True, warn=False, log_path=log_path
+        )
+        model.learn(100_000, callback=evaluation)
     assert len(evaluation.evaluations_results) == 10
     return float(evaluation.best_mean_reward)
 
