@@ -37,7 +37,7 @@ default:
 # 618 +- 43 s per run (166 env-steps/s, 2 runs sharing the 2 cores).
 # Since 2026-12-16 MemoPPO's defaults are train_prefix "window", no segment randomisation and old_policy "update";
 # this entry keeps the settings it was measured with: seg_jitter 0.2 and old_policy "behaviour" (the new
-# defaults, measured beside the previous ones: docs/guide/learning.md, level within the noise here).
+# defaults, measured beside the previous ones: docs/guide/learning_log.md, level within the noise here).
 CartPoleNoVel-v1:
   normalize: "{'norm_obs': True, 'norm_reward': False}"
   n_envs: 8
@@ -138,7 +138,7 @@ sb3_memo/TMaze1000-v0:
 # Dark-Key-To-Door in 500-step trials (the paper's key-door task; the paper trains with AMAGO for ~40M steps,
 # l_seg 256 / l_sum 32 at 4 layers). CPU-sized: 2 layers, l_seg 64, l_sum 8 (8x compression, as the paper), the
 # default recipe (train_prefix "window") with rows of up to 1024 steps. Budget 1e6 steps (the issue's target budget).
-# Measured results and run times: docs/guide/learning.md, "Dark-Key-To-Door".
+# Measured results and run times: docs/guide/learning_log.md, "Dark-Key-To-Door".
 sb3_memo/DarkKeyToDoorTrial-v0:
   n_envs: 8
   n_timesteps: !!float 1e6

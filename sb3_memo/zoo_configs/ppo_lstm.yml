@@ -102,7 +102,7 @@ sb3_memo/TMaze1000-v0:
 
 # Dark-Key-To-Door in 500-step trials (the paper's key-door task; the paper trains with AMAGO for ~40M steps).
 # Not tuned yet; starting point: the zoo's recurrent recipe with n_steps = batch_size = 1024 >= 2 x 500.
-# Budget 1e6 steps (the issue's target budget). Measured: docs/guide/learning.md, "Dark-Key-To-Door".
+# Budget 1e6 steps (the issue's target budget). Measured: docs/guide/learning_log.md, "Dark-Key-To-Door".
 sb3_memo/DarkKeyToDoorTrial-v0:
   n_envs: 8
   n_timesteps: !!float 1e6
