@@ -37,6 +37,7 @@ import queue
 import resource
 import shutil
 import signal
+import threading
 import sys
 import time
 import traceback
@@ -821,7 +822,8 @@ def run_all(specs: list[RunSpec], jobs: int, on_result: Any, console: Any) -> tu
 
     # A SIGTERM (a job scheduler, `kill`) must stop the runs too: only the parent gets it, and spawned workers
     # would otherwise train on as orphans, writing into the folders a resumed comparison uses.
-    previous_sigterm = signal.signal(signal.SIGTERM, stop)
+    in_main_thread = threading.current_thread() is threading.main_thread()  # only there can Python set handlers
+    previous_sigterm = signal.signal(signal.SIGTERM, stop) if in_main_thread else None
     try:
         with Live(Group(bars, _status_table(status)), console=console, refresh_per_second=4) as live:
             while waiting or running:
@@ -845,7 +847,8 @@ def run_all(specs: list[RunSpec], jobs: int, on_result: Any, console: Any) -> tu
         for _spec, process in running.values():
             process.join()
     finally:
-        signal.signal(signal.SIGTERM, previous_sigterm)
+        if in_main_thread:
+            signal.signal(signal.SIGTERM, previous_sigterm)
     interrupted_record = {"status": "interrupted", "evaluations": []}
     ordered = [records.get(spec.key) or {"algo": spec.algo, "seed": spec.seed, **interrupted_record} for spec in specs]
     return ordered, interrupted

@@ -412,3 +412,23 @@ def test_icl_curves_keep_the_episode_indices_most_trials_reached():
     cut = _common_episodes(curve)
     assert cut["n_trials"] == [20, 20, 12, 10] and cut["return"] == [0.4, 0.5, 0.6, 0.7] and len(cut["success"]) == 4
     assert _common_episodes({"return": [1.0]}) == {"return": [1.0]}
+
+
+def test_run_all_works_off_the_main_thread():
+    """Python sets signal handlers only in the main thread: compare called from a thread must not fail on that."""
+    import threading
+
+    from rich.console import Console
+
+    errors = []
+
+    def call() -> None:
+        try:
+            compare.run_all([], 1, lambda records: None, Console(quiet=True))
+        except Exception as error:  # reported below, so the test shows it
+            errors.append(repr(error))
+
+    thread = threading.Thread(target=call)
+    thread.start()
+    thread.join()
+    assert errors == []
