@@ -312,11 +312,11 @@ class OldApiResetEnv(ScriptedEnv):
 
 def test_reset_without_options_names_the_fix():
     env = TrialWrapper(NoOptionsEnv(), trial_episodes=2)
-    with pytest.raises(TypeError, match=r"add the two keyword arguments"):
+    with pytest.raises(ValueError, match=r"add the two keyword arguments"):
         env.reset()
 
 
 def test_old_api_reset_is_not_mis_unpacked():
     env = TrialWrapper(OldApiResetEnv(), trial_episodes=2)
-    with pytest.raises(TypeError, match="old Gym API"):
+    with pytest.raises(ValueError, match="old Gym API"):
         env.reset()

@@ -229,14 +229,14 @@ class TrialWrapper(gym.Wrapper):
         except TypeError as error:
             if "options" not in str(error) and "seed" not in str(error):
                 raise
-            raise TypeError(
+            raise ValueError(
                 f"TrialWrapper resets the inner env with reset(seed=..., options={options}), but "
                 f"{type(self.env.unwrapped).__name__}.reset does not accept them ({error}). Gymnasium's API is "
                 "reset(self, *, seed=None, options=None) -> (obs, info): add the two keyword arguments (an env may "
                 "ignore options; each episode is then a new task)."
             ) from error
         if not (isinstance(result, tuple) and len(result) == 2 and isinstance(result[1], dict)):
-            raise TypeError(
+            raise ValueError(
                 f"{type(self.env.unwrapped).__name__}.reset returned {type(result).__name__}, not (obs, info): "
                 "that is the old Gym API. Return (obs, info) as Gymnasium does, or wrap the env in "
                 "shimmy's GymV21CompatibilityV0."
