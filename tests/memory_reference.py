@@ -39,25 +39,46 @@ def reference_rerun(model: MemoTransformer, row: th.Tensor, seg_len: int) -> th.
     return th.cat(outs)
 
 
+def within_episode_steps(episode_starts: th.Tensor) -> list[int]:
+    """The step of each token inside its inner episode, counted in a plain loop (0 at the trial start)."""
+    steps: list[int] = []
+    for i, start in enumerate(episode_starts.tolist()):
+        steps.append(0 if i == 0 or start else steps[-1] + 1)
+    return steps
+
+
 def reference_full_context(model: MemoTransformer, row: th.Tensor, episode_starts: th.Tensor | None = None) -> th.Tensor:
-    """FCT over a whole trial with an explicit mask: causal, optional window, optional no-IEA."""
+    """
+    FCT over a whole trial with an explicit mask: causal, optional window, optional no-IEA. With
+    ``fct_positions="paper"``: the learned within-episode position is added to each token, RoPE rotates by the
+    episode index, and every layer's sink key (value zero) is an extra key no query is masked from.
+    """
     cfg = model.config
     T = len(row)
     t = th.arange(T)
+    starts = th.zeros(T, dtype=th.bool) if episode_starts is None else episode_starts.bool()
+    episode = starts.long().cumsum(0)
     mask = t[None, :] <= t[:, None]
     if cfg.stream_window is not None:
         mask &= t[None, :] > t[:, None] - cfg.stream_window
     if not cfg.inter_episode_attention:
-        episode = th.zeros(T, dtype=th.long) if episode_starts is None else episode_starts.long().cumsum(0)
         mask &= episode[None, :] == episode[:, None]
-    return _run_plain(model, row, t, mask)
+    if cfg.fct_positions != "paper":
+        return _run_plain(model, row, t, mask)
+    tokens = row + model.episode_position.weight[th.tensor(within_episode_steps(starts))]
+    sinks = [model.attention_sink[i][None, :, None] for i in range(cfg.n_layers)]  # (1, H, 1, hd)
+    kvs = [ConcatKV(sink, th.zeros_like(sink)) for sink in sinks]
+    mask = th.cat([th.ones(T, 1, dtype=th.bool), mask], dim=1)
+    return model._run(tokens[None], episode[None], mask[None, None], kvs)[0]
 
 
 def reference_sequential_kv(model: MemoTransformer, row: th.Tensor, seg_len: int) -> th.Tensor:
     """
     Memo with memory held as KV, one trial at a time: used for the direct-KV ablation and for the
     streaming budget, where a summary's KV is fixed when it is written and the oldest memory
-    tokens are evicted (no re-indexing of positions).
+    tokens are evicted (no re-indexing of positions). Direct-KV places the tokens at their places in the
+    interleaved stream of observations and summary queries (the paper's appendix), so memory keys always
+    sit before the tokens that read them.
     """
     cfg = model.config
     L, l_sum = cfg.n_layers, cfg.l_sum
@@ -77,7 +98,10 @@ def reference_sequential_kv(model: MemoTransformer, row: th.Tensor, seg_len: int
     for a in range(0, len(row), seg_len):
         seg = row[a : a + seg_len]
         full = len(seg) == seg_len
-        base = n * l_sum if cfg.variant == "memo" else l_sum * (n > 0)
+        if cfg.direct_kv:
+            base = a + n * l_sum  # a observations and n * l_sum queries came before
+        else:
+            base = n * l_sum if cfg.variant == "memo" else l_sum * (n > 0)
         tokens = th.cat([seg] + ([model.summary_queries] if full else []))
         positions = th.cat([base + th.arange(len(seg))] + ([base + seg_len + th.arange(l_sum)] if full else []))
         m = min(len(mem_k[0]), budget) if budget is not None else len(mem_k[0])

@@ -407,6 +407,15 @@ def test_batch_size_one_with_advantage_normalisation_is_an_error():
     assert all(th.isfinite(p).all() for p in model.policy.parameters())
 
 
+def test_a_rollout_of_one_transition_with_advantage_normalisation_is_an_error():
+    """Stock PPO refuses n_steps * n_envs = 1 for the same reason (a NaN advantage std)."""
+    with pytest.raises(ValueError, match=r"n_steps \* n_envs = 1"):
+        MemoPPO("MlpPolicy", "CartPole-v1", n_steps=1, policy_kwargs=tiny_kwargs())
+    model = MemoPPO("MlpPolicy", "CartPole-v1", n_steps=1, normalize_advantage=False, policy_kwargs=tiny_kwargs())
+    model.learn(4)
+    assert all(th.isfinite(p).all() for p in model.policy.parameters())
+
+
 def test_a_remainder_of_one_transition_is_not_its_own_minibatch():
     """n_steps=33, batch_size=32: the packer would leave a minibatch of 1 (NaN advantage std); it is merged."""
     model = MemoPPO("MlpPolicy", "CartPole-v1", n_steps=33, batch_size=32, n_epochs=2, seed=0, policy_kwargs=tiny_kwargs())
@@ -502,6 +511,24 @@ def test_nan_in_the_observations_memo_ppo_bootstraps_from_is_caught():
     model = MemoPPO("MlpPolicy", env, n_steps=16, batch_size=16, policy_kwargs=tiny_kwargs())
     with pytest.raises(ValueError, match="NaN or inf observation"):
         model.learn(32)
+    assert all(th.isfinite(p).all() for p in model.policy.parameters())
+
+
+class NaNAfterRolloutEnv(ObsSpaceEnv):
+    """Finite observations, except the one after step 16: the rollout's last ``new_obs``, never acted on."""
+
+    def step(self, action):
+        obs, reward, _, _, info = super().step(action)
+        obs = np.full_like(obs, np.nan) if self.t == 16 else obs
+        return obs, reward, False, False, info
+
+
+def test_nan_in_the_last_new_obs_of_a_rollout_is_caught_before_the_update():
+    env = DummyVecEnv([lambda: NaNAfterRolloutEnv(spaces.Box(-1, 1, (2,)))])
+    model = MemoPPO("MlpPolicy", env, n_steps=16, batch_size=16, policy_kwargs=tiny_kwargs())
+    with pytest.raises(ValueError, match="NaN or inf observation"):
+        model.learn(16)
+    assert model._n_updates == 0
     assert all(th.isfinite(p).all() for p in model.policy.parameters())
 
 

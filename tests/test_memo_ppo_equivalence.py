@@ -162,9 +162,29 @@ def test_no_inter_episode_attention_reads_inner_episode_starts_from_observations
     assert (model._last_lstm_states.pi.episode > 1).any()  # inner episodes were counted while acting
 
 
-def test_no_inter_episode_attention_needs_the_flag():
+@pytest.mark.parametrize("prefix", ALL_PREFIXES)
+@pytest.mark.parametrize("shared", [True, False])
+def test_the_paper_fct_positions_read_inner_episode_starts_from_observations(prefix, shared):
+    model = make_model(
+        "fct",
+        prefix,
+        dict_obs=True,
+        shared=shared,
+        memory_extra=dict(fct_positions="paper", max_episode_steps=64),
+        policy_extra=dict(inner_episode_flag="episode_start"),
+    )
+    check_rollouts(model, 2)
+    state = model._last_lstm_states.pi
+    assert (state.episode > 1).any()  # inner episodes were counted while acting
+    assert (state.episode_step < state.trial_step).any()  # and the within-episode step restarted with them
+
+
+@pytest.mark.parametrize(
+    "memory_extra", [dict(inter_episode_attention=False), dict(fct_positions="paper", max_episode_steps=64)]
+)
+def test_memories_that_read_inner_episodes_need_the_flag(memory_extra):
     with pytest.raises(ValueError, match="inner_episode_flag"):
-        make_model("fct", "grad", dict_obs=True, memory_extra=dict(inter_episode_attention=False))
+        make_model("fct", "grad", dict_obs=True, memory_extra=memory_extra)
 
 
 def test_dict_observations_and_separate_critic():

@@ -50,10 +50,6 @@ def test_memory_accounting(variant, window):
     assert state.bytes_held().tolist() == [w * per_token for w in want]
 
 
-def segment_of(t: int) -> int:
-    return t // L_SEG
-
-
 @pytest.mark.parametrize("variant", ["memo", "rmt"])
 def test_gradient_reaches_segment_zero(variant):
     model = make(variant=variant).train()
@@ -62,21 +58,6 @@ def test_gradient_reaches_segment_zero(variant):
     y[:, 4 * L_SEG :].pow(2).sum().backward()
     grad = x.grad.abs().sum(-1)  # (B, T)
     assert (grad[:, :L_SEG].sum(-1) > 0).all()
-
-
-@pytest.mark.parametrize("k", [1, 2, 3])
-def test_tbptt_cuts_gradients_older_than_k_segments(k):
-    model = make(variant="memo", tbptt_segments=k).train()
-    n_seg = 6
-    x = th.randn(2, n_seg * L_SEG, 16, requires_grad=True)
-    y, _ = model.forward_trials(x, segment_length=L_SEG)
-    last = n_seg - 1
-    y[:, last * L_SEG :].pow(2).sum().backward()
-    per_segment = x.grad.abs().sum(-1).view(2, n_seg, L_SEG).sum(-1)  # (B, n_seg)
-    assert (per_segment[:, : last - k] == 0).all()  # older than k segments: exactly zero
-    assert (per_segment[:, last] > 0).all()
-    if k > 1:  # memory inside the window still carries gradient
-        assert (per_segment[:, last - (last % k)] > 0).all()
 
 
 def test_without_tbptt_every_segment_gets_gradient():
@@ -124,6 +105,7 @@ def test_dropout_and_depth_dropout_only_in_training():
         (dict(variant="memo", inter_episode_attention=False), "variant='fct'"),
         (dict(mlp="relu"), "Unknown mlp"),
         (dict(tbptt_segments=0), "tbptt_segments"),
+        (dict(variant="memo", fct_positions="paper", max_episode_steps=8), "variant='fct'"),
         (dict(variant="fct", direct_kv=True), "direct_kv"),
         (dict(dropout=1.5), "dropout"),
     ],
@@ -161,16 +143,22 @@ def test_state_select_copy_pickle_and_device(variant):
     th.testing.assert_close(_drive(model, sub, more[[2, 0]]), expected[[2, 0]], atol=0, rtol=0)
 
 
-def test_reset_masks_stale_keys_instead_of_zeroing_them():
-    model = make(variant="memo")
+@pytest.mark.parametrize("variant", ["memo", "rmt", "fct"])
+def test_a_reset_masks_the_old_trial_and_leaves_nothing_non_finite(variant):
+    """After a reset the row acts as a fresh one, even if the old trial wrote NaN into its slots."""
+    model = make(variant=variant)
     state = model.initial_state(2)
-    _drive(model, state, th.randn(2, 2 * L_SEG + 1, 16))
+    poisoned = th.randn(2, 2 * L_SEG + 1, 16)
+    poisoned[0, L_SEG + 1] = float("nan")  # row 0's memory and segment slots get NaN
+    _drive(model, state, poisoned)
+    assert not th.isfinite(state.k[:, 0]).all()
     fresh = model.initial_state(2)
-    x = th.randn(2, 16)
-    y_reset = model.step(x, state, episode_start=th.tensor([True, True]))
-    y_fresh = model.step(x, fresh)
+    xs = th.randn(2, L_SEG + 2, 16)
+    starts = th.tensor([True, True])
+    y_reset = th.stack([model.step(xs[:, t], state, episode_start=starts if t == 0 else None) for t in range(xs.shape[1])], 1)
+    y_fresh = _drive(model, fresh, xs)
+    assert th.isfinite(y_reset).all()
     th.testing.assert_close(y_reset, y_fresh, atol=1e-6, rtol=0)
-    assert state.k.abs().sum() > fresh.k.abs().sum()  # stale KV is still there, only masked
 
 
 def test_unbounded_memory_grows_and_stays_exact():

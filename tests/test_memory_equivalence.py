@@ -23,11 +23,18 @@ VARIANTS = {
     "fct": dict(variant="fct"),
     "fct-no-iea": dict(variant="fct", inter_episode_attention=False),
     "memo-tbptt2": dict(variant="memo", tbptt_segments=2),
+    "rmt-tbptt1": dict(variant="rmt", tbptt_segments=1),
     "memo-direct-kv": dict(variant="memo", direct_kv=True),
     "rmt-direct-kv": dict(variant="rmt", direct_kv=True),
+    "memo-direct-kv-stream": dict(variant="memo", direct_kv=True, stream_window=L_SEG + 2 * L_SUM),
     "memo-stream": dict(variant="memo", stream_window=L_SEG + 2 * L_SUM),
     "memo-stream-ragged-budget": dict(variant="memo", stream_window=L_SEG + L_SUM + 1),
     "fct-stream": dict(variant="fct", stream_window=7),
+    # The paper's FCT: attention sink, learned within-episode positions, RoPE over the inner-episode index.
+    "fct-paper": dict(variant="fct", fct_positions="paper", max_episode_steps=T),
+    "fct-paper-no-iea": dict(variant="fct", fct_positions="paper", max_episode_steps=T, inter_episode_attention=False),
+    "fct-paper-stream": dict(variant="fct", fct_positions="paper", max_episode_steps=T, stream_window=7),
+    "fct-paper-tbptt2": dict(variant="fct", fct_positions="paper", max_episode_steps=T, tbptt_segments=2),
 }
 
 
@@ -131,7 +138,7 @@ def test_continuing_from_a_state_and_rebuilding_it(name):
     for b in range(B):
         th.testing.assert_close(y1[b, : l1[b]], acted[b, : cut[b]], atol=TOL, rtol=0)
         th.testing.assert_close(y2[b, : l2[b]], acted[b, cut[b] :], atol=TOL, rtol=0)
-    for name_ in ("seg_len", "mem_len", "mem_written", "n_segments", "trial_step"):
+    for name_ in ("seg_len", "mem_len", "mem_written", "n_segments", "trial_step", "episode", "episode_step"):
         assert th.equal(getattr(s2, name_), getattr(acting_state, name_)), name_
     # The rebuilt state acts exactly like the one that stepped through the trial.
     more = th.randn(B, 2 * L_SEG + 1, 16)

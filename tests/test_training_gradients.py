@@ -14,16 +14,27 @@ from sb3_memo.memory import MemoConfig, MemoTransformer
 D, H = 16, 2
 
 
-@pytest.mark.parametrize("variant", ["memo", "rmt", "fct", "memo-direct-kv"])
+VARIANTS = {
+    "memo": dict(variant="memo"),
+    "rmt": dict(variant="rmt"),
+    "fct": dict(variant="fct"),
+    "memo-direct-kv": dict(variant="memo", direct_kv=True),
+    "memo-tbptt2": dict(variant="memo", tbptt_segments=2),
+    "fct-paper": dict(variant="fct", fct_positions="paper", max_episode_steps=32),
+}
+
+
+@pytest.mark.parametrize("variant", list(VARIANTS))
 @pytest.mark.parametrize("from_state", [False, True])
 def test_ragged_batch_gives_each_row_its_own_gradients(variant, from_state):
     """Rows taking 1 to 4 chunks, out of order: batched outputs and gradients equal each row run alone."""
     th.manual_seed(0)
-    kwargs = dict(variant="memo", direct_kv=True) if variant == "memo-direct-kv" else dict(variant=variant)
-    model = MemoTransformer(MemoConfig(d_model=D, n_layers=2, n_heads=H, d_ff=32, l_seg=5, l_sum=2, **kwargs)).train()
+    cfg = MemoConfig(d_model=D, n_layers=2, n_heads=H, d_ff=32, l_seg=5, l_sum=2, **VARIANTS[variant])
+    model = MemoTransformer(cfg).train()
     lengths = th.tensor([3, 17, 0, 9, 12, 5])
     B, T = len(lengths), int(lengths.max())
     x = th.randn(B, T, D)
+    inner = th.rand(B, T) < 0.2
     state = None
     if from_state:  # rows start mid-segment, at different fills
         with th.no_grad():
@@ -34,7 +45,7 @@ def test_ragged_batch_gives_each_row_its_own_gradients(variant, from_state):
         model.zero_grad()
         xb = x[rows].clone().requires_grad_(True)
         sb = None if state is None else state.select(rows)
-        y, _ = model.forward_trials(xb, lengths[rows], state=sb, segment_length=4)
+        y, _ = model.forward_trials(xb, lengths[rows], state=sb, inner_episode_starts=inner[rows], segment_length=4)
         if y.requires_grad:  # a row of length 0 alone has no graph: its gradients are zero
             (y * th.linspace(-1, 1, D)).square().sum().backward()
         grad_x = xb.grad if xb.grad is not None else th.zeros_like(xb)

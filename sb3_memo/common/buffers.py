@@ -23,6 +23,8 @@ from sb3_memo.common.type_aliases import MemoRolloutBufferSamples, MemoRows, Mem
 ObsArray = np.ndarray | dict[str, np.ndarray]
 
 PREFIX_MODES = ("window", "grad", "no_grad", "state")
+#: Where GAE stops bootstrapping: only at trial ends (returns span the trial), or also at inner-episode ends.
+GAE_BOUNDARIES = ("trial", "inner_episode")
 
 
 class TrialHistory:
@@ -175,6 +177,9 @@ class MemoRolloutBuffer(RolloutBuffer):
         start at their trial's first step or at the env's window start; ``"state"``: rows start from the
         stored acting state (see ``MemoPPO``).
     :param prefix_grad_segments: With ``"grad"``, keep gradients only through the last ``k`` prefix segments.
+    :param gae_boundary: ``"trial"``: GAE bootstraps across inner episodes and stops only at trial ends (SB3's
+        episode ends); ``"inner_episode"``: it also stops at the inner-episode ends marked with
+        :meth:`mark_inner_episode_ends` (see ``MemoPPO``).
     """
 
     def __init__(
@@ -190,13 +195,17 @@ class MemoRolloutBuffer(RolloutBuffer):
         chunk_len: int | None = None,
         prefix: str = "grad",
         prefix_grad_segments: int | None = None,
+        gae_boundary: str = "trial",
     ) -> None:
+        self.gae_boundary = gae_boundary
         super().__init__(buffer_size, observation_space, action_space, device, gae_lambda, gamma, n_envs)
         self._setup_rows(observation_space, n_envs, history, chunk_len, prefix, prefix_grad_segments)
 
     def _setup_rows(self, observation_space, n_envs, history, chunk_len, prefix, prefix_grad_segments) -> None:
         if prefix not in PREFIX_MODES:
             raise ValueError(f"Unknown prefix mode {prefix!r}: use one of {PREFIX_MODES}.")
+        if self.gae_boundary not in GAE_BOUNDARIES:
+            raise ValueError(f"Unknown gae_boundary {self.gae_boundary!r}: use one of {GAE_BOUNDARIES}.")
         self.history = history if history is not None else make_trial_history(observation_space, n_envs)
         self.chunk_len = chunk_len or self.buffer_size
         self.prefix = prefix
@@ -221,23 +230,93 @@ class MemoRolloutBuffer(RolloutBuffer):
 
     def reset(self) -> None:
         super().reset()
+        self._reset_rows()
+
+    def _reset_rows(self) -> None:
         self.chunk_states = {}
         self._samples: dict[tuple[int, ...], MemoRolloutBufferSamples] = {}
         self.window_starts, self.window_states = np.zeros(self.n_envs, dtype=np.int64), None
+        #: ``(n_steps, n_envs)``: 1 where the step ended an inner episode (also where the trial ended with it).
+        self.inner_episode_ends = np.zeros((self.buffer_size, self.n_envs), dtype=np.float32)
+        #: The loss steps ``[start, end)`` of the update the next :meth:`get` serves.
+        self.loss_range = (0, self.buffer_size)
+        self._gae_bootstrap: tuple[np.ndarray, np.ndarray] | None = None
+        self._n_gae_steps = self.buffer_size
+
+    def mark_inner_episode_ends(self, ends: np.ndarray) -> None:
+        """
+        Mark which envs' next step (the one :meth:`add` stores next) ends an inner episode of their trial.
+
+        :param ends: ``(n_envs,)`` booleans.
+        """
+        self.inner_episode_ends[self.pos] = np.asarray(ends, dtype=np.float32)
+
+    def set_loss_range(self, start: int, end: int) -> None:
+        """
+        Serve the loss steps ``[start, end)`` of every env in the next :meth:`get` and :meth:`all_rows`
+        (a partial update); the steps before stay in the rows as their prefix.
+
+        :param start: First loss step.
+        :param end: One past the last loss step; the buffer must hold it.
+        """
+        if not 0 <= start < end <= self.buffer_size or (end > self.pos and not self.full):
+            raise ValueError(f"Loss range [{start}, {end}) is not inside the {self.pos} steps collected.")
+        self.loss_range = (start, end)
+        self._samples = {}
+
+    # ------------------------------------------------------------------ returns
+    def compute_returns_and_advantage(self, last_values: th.Tensor, dones: np.ndarray, n_steps: int | None = None) -> None:
+        """
+        SB3's GAE over the first ``n_steps`` steps, stopping at trial ends and, with ``gae_boundary="inner_episode"``,
+        at inner-episode ends too.
+
+        :param last_values: ``(n_envs,)`` values of the observation after step ``n_steps - 1``.
+        :param dones: ``(n_envs,)``: that observation starts a new trial (no bootstrap).
+        :param n_steps: Steps to cover (default: the whole buffer); later steps are zeroed.
+        """
+        self._gae_bootstrap = (last_values.clone().cpu().numpy().flatten(), np.asarray(dones, dtype=np.float32))
+        self._n_gae_steps = self.buffer_size if n_steps is None else n_steps
+        self.recompute_returns_and_advantage()
+
+    def recompute_returns_and_advantage(self) -> None:
+        """GAE again from the current ``values`` (after :meth:`set_old_policy`), with the last bootstrap given."""
+        assert self._gae_bootstrap is not None, "compute_returns_and_advantage must run first."
+        last_values, dones = self._gae_bootstrap
+        n = self._n_gae_steps
+        # An inner-episode end is terminal for that episode's returns: no value of the next episode flows back.
+        inner_ends = self.inner_episode_ends if self.gae_boundary == "inner_episode" else np.zeros_like(self.rewards)
+        self.advantages[n:] = 0.0
+        last_gae_lam = 0.0
+        for step in reversed(range(n)):
+            if step == n - 1:
+                next_non_terminal, next_values = 1.0 - dones, last_values
+            else:
+                next_non_terminal, next_values = 1.0 - self.episode_starts[step + 1], self.values[step + 1]
+            next_non_terminal = next_non_terminal * (1.0 - inner_ends[step])
+            delta = self.rewards[step] + self.gamma * next_values * next_non_terminal - self.values[step]
+            last_gae_lam = delta + self.gamma * self.gae_lambda * next_non_terminal * last_gae_lam
+            self.advantages[step] = last_gae_lam
+        self.returns = self.advantages + self.values
+        self._samples = {}
 
     # ------------------------------------------------------------------ layout
     def chunks(self) -> list[TrainingChunk]:
-        """Every env's rollout cut at trial starts and at multiples of ``chunk_len``."""
+        """
+        Every env's loss steps (:attr:`loss_range`, by default the whole rollout) cut at trial starts and at
+        multiples of ``chunk_len``.
+        """
         out = []
-        grid = set(range(0, self.buffer_size, self.chunk_len))
+        first, end = self.loss_range
+        grid = set(range(0, end, self.chunk_len))
         for env in range(self.n_envs):
-            starts = set(np.flatnonzero(self.episode_starts[:, env] > 0.5).tolist())
-            cuts = sorted(grid | starts | {self.buffer_size})
+            starts = set(np.flatnonzero(self.episode_starts[:end, env] > 0.5).tolist())
+            cuts = sorted(grid | starts | {first, end})
             trial_start = 0 if 0 in starts else None
             for a, b in itertools.pairwise(cuts):
                 if a in starts:
                     trial_start = a
-                out.append(TrainingChunk(env, a, b, trial_start))
+                if a >= first:
+                    out.append(TrainingChunk(env, a, b, trial_start))
         return out
 
     def _pack(self, chunks: list[TrainingChunk], batch_size: int) -> list[tuple[int, ...]]:
@@ -290,9 +369,8 @@ class MemoRolloutBuffer(RolloutBuffer):
 
         :param batch_size: Loss transitions per minibatch (default: the whole rollout).
         """
-        assert self.full, "The rollout buffer must be full before sampling."
-        batch_size = batch_size or self.buffer_size * self.n_envs
-        chunks = self.chunks()
+        chunks = self._loss_chunks()
+        batch_size = batch_size or sum(c.end - c.start for c in chunks)
         # Rows do not depend on the weights: a minibatch that recurs in the next epoch (always, when one
         # minibatch holds the whole rollout) is reused instead of rebuilt. Only the last epoch's are kept.
         previous, self._samples = self._samples, {}
@@ -303,6 +381,10 @@ class MemoRolloutBuffer(RolloutBuffer):
             self._samples[group] = samples
             yield samples
 
+    def _loss_chunks(self) -> list[TrainingChunk]:
+        assert self.full or self.pos >= self.loss_range[1], "The rollout buffer must hold the loss steps before sampling."
+        return self.chunks()
+
     def all_rows(
         self, batch_size: int | None = None
     ) -> Generator[tuple[MemoRolloutBufferSamples, np.ndarray, np.ndarray], None, None]:
@@ -311,9 +393,8 @@ class MemoRolloutBuffer(RolloutBuffer):
 
         :param batch_size: Loss transitions per minibatch (default: the whole rollout).
         """
-        assert self.full, "The rollout buffer must be full before sampling."
-        batch_size = batch_size or self.buffer_size * self.n_envs
-        chunks = self.chunks()
+        chunks = self._loss_chunks()
+        batch_size = batch_size or sum(c.end - c.start for c in chunks)
         for group in self._pack(chunks, batch_size):
             members = [chunks[i] for i in group]
             yield self._get_samples(members), *_loss_indices(members)
@@ -390,6 +471,7 @@ class DictMemoRolloutBuffer(DictRolloutBuffer, MemoRolloutBuffer):
     :param chunk_len: Longest run of loss steps in one row.
     :param prefix: See :class:`MemoRolloutBuffer`.
     :param prefix_grad_segments: See :class:`MemoRolloutBuffer`.
+    :param gae_boundary: See :class:`MemoRolloutBuffer`.
     """
 
     def __init__(
@@ -405,16 +487,16 @@ class DictMemoRolloutBuffer(DictRolloutBuffer, MemoRolloutBuffer):
         chunk_len: int | None = None,
         prefix: str = "grad",
         prefix_grad_segments: int | None = None,
+        gae_boundary: str = "trial",
     ) -> None:
+        self.gae_boundary = gae_boundary
         DictRolloutBuffer.__init__(self, buffer_size, observation_space, action_space, device, gae_lambda, gamma, n_envs)
         self.fresh_states = None
         self._setup_rows(observation_space, n_envs, history, chunk_len, prefix, prefix_grad_segments)
 
     def reset(self) -> None:
         DictRolloutBuffer.reset(self)
-        self.chunk_states = {}
-        self._samples = {}
-        self.window_starts, self.window_states = np.zeros(self.n_envs, dtype=np.int64), None
+        self._reset_rows()
 
     def get(self, batch_size: int | None = None) -> Generator[MemoRolloutBufferSamples, None, None]:
         return MemoRolloutBuffer.get(self, batch_size)

@@ -81,7 +81,8 @@ class MemoActorCriticPolicy(ActorCriticPolicy):
         ``False`` gives the critic its own memory core of the same config.
     :param inner_episode_flag: Where the observation says that an inner episode starts (a Dict key, such as
         :class:`~sb3_memo.common.wrappers.TrialWrapper`'s ``"episode_start"``, or an index into a flat Box).
-        Needed by the no-IEA baseline (``inter_episode_attention=False``); unused otherwise.
+        Needed by the no-IEA baseline (``inter_episode_attention=False``) and the paper's FCT positions
+        (``fct_positions="paper"``); unused otherwise.
     """
 
     def __init__(
@@ -108,9 +109,9 @@ class MemoActorCriticPolicy(ActorCriticPolicy):
         inner_episode_flag: str | int | None = None,
     ) -> None:
         self.memory_config = make_memory_config(memory_kwargs)
-        if not self.memory_config.inter_episode_attention and inner_episode_flag is None:
+        if self.memory_config.uses_inner_episodes and inner_episode_flag is None:
             raise ValueError(
-                "inter_episode_attention=False (no-IEA) needs the inner-episode starts: pass "
+                "inter_episode_attention=False (no-IEA) and fct_positions='paper' need the inner-episode starts: pass "
                 "inner_episode_flag='episode_start' (TrialWrapper's Dict key) or the index of that feature in a flat Box."
             )
         self.inner_episode_flag = inner_episode_flag
@@ -185,8 +186,8 @@ class MemoActorCriticPolicy(ActorCriticPolicy):
         return MemoStates(self.memory.initial_state(n_envs, self.device, max_steps), vf)
 
     def _inner_starts(self, obs: PyTorchObs) -> th.Tensor | None:
-        """``(*batch)`` inner-episode-start flags read from the observation (no-IEA only), else ``None``."""
-        if self.memory_config.inter_episode_attention:
+        """``(*batch)`` inner-episode-start flags read from the observation, where the memory uses them, else ``None``."""
+        if not self.memory_config.uses_inner_episodes:
             return None
         flag = self.inner_episode_flag
         if isinstance(obs, dict):

@@ -10,12 +10,19 @@ One iteration, top to bottom:
    policy re-runs through ``forward_trials`` with their history prefix (see ``train_prefix``).
 3. The trial history takes the rollout, and ongoing trials are re-encoded from it with the new
    weights (the refresh), so the next rollout acts on a cache consistent with the weights.
+
+With ``partial_updates=k`` (ReLIC's schedule), steps 2 and 3 also run ``k`` times inside the rollout:
+every ``n_steps / (k + 1)`` steps, a PPO update on the steps collected since the previous update (their
+rows keep the whole trial prefix), then a refresh from the history and the rollout so far; the update
+at the rollout end covers the whole rollout.
 """
 
 from __future__ import annotations
 
+import os
 import time
 import warnings
+from pathlib import Path
 from typing import Any, ClassVar, TypeVar
 
 import numpy as np
@@ -29,7 +36,14 @@ from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedul
 from stable_baselines3.common.utils import FloatSchedule, obs_as_tensor
 from stable_baselines3.common.vec_env import VecEnv
 
-from sb3_memo.common.buffers import PREFIX_MODES, DictMemoRolloutBuffer, MemoRolloutBuffer, make_trial_history, pad_rows
+from sb3_memo.common.buffers import (
+    GAE_BOUNDARIES,
+    PREFIX_MODES,
+    DictMemoRolloutBuffer,
+    MemoRolloutBuffer,
+    make_trial_history,
+    pad_rows,
+)
 from sb3_memo.common.policies import MemoActorCriticPolicy
 from sb3_memo.common.type_aliases import MemoStates
 from sb3_memo.memo_ppo.policies import CnnMemoPolicy, MemoPolicy, MlpMemoPolicy, MultiInputMemoPolicy
@@ -100,6 +114,23 @@ class MemoPPO(RecurrentPPO):
         difference between the acting and the recomputed log-probabilities, ``"update"`` only).
     :param refresh: Re-encode ongoing trials from their history after each update (turn off only to
         measure its value: acting then uses a cache computed with older weights).
+    :param gae_boundary: Where returns and advantages stop bootstrapping. ``"trial"`` (the default): only at
+        trial ends (SB3's episode ends), so under :class:`~sb3_memo.common.wrappers.TrialWrapper` returns span
+        the trial's inner episodes, as in AMAGO. ``"inner_episode"``: also at every inner-episode end (a step
+        whose ``info`` holds TrialWrapper's ``"inner_episode"``), which is then terminal for its episode's
+        returns, as in the paper's on-policy (ReLIC) code; a trial that is cut off on such a step is not
+        bootstrapped either. Without inner episodes (no ``"inner_episode"`` info) both are the same.
+    :param partial_updates: ReLIC's schedule: ``k`` partial PPO updates inside each rollout, one every
+        ``n_steps / (k + 1)`` steps (which must be an integer), each on the steps collected since the previous
+        update (their rows keep the trial prefix) and each followed by a refresh of the acting memory; the
+        update at the rollout end covers the whole rollout. The paper: 15 (16 updates per rollout of 4096).
+        ``0`` (the default): one update per rollout.
+    :param init_from: Path of a saved MemoPPO model (typically ``variant="fct"``) whose weights initialise this
+        one when it is built (the paper's AC baseline: Memo from a pre-trained full-context transformer). The
+        memory core's parameters must all fit (a ``ValueError`` lists those that do not); the rest of the
+        policy is copied where the shapes match. Parameters the checkpoint lacks (Memo's summary queries
+        beside an FCT) stay fresh; :attr:`init_report` lists both, printed with ``verbose >= 1``. Not applied
+        again by :meth:`load`.
     :param _init_setup_model: Whether or not to build the network at the creation of the instance.
     """
 
@@ -144,8 +175,32 @@ class MemoPPO(RecurrentPPO):
         max_history: int | None = None,
         refresh: bool = True,
         old_policy: str = "update",
+        gae_boundary: str = "trial",
+        partial_updates: int = 0,
+        init_from: str | None = None,
         _init_setup_model: bool = True,
     ) -> None:
+        if gae_boundary not in GAE_BOUNDARIES:
+            raise ValueError(
+                f"Unknown gae_boundary {gae_boundary!r}: use 'trial' (returns span the trial, as AMAGO) or "
+                "'inner_episode' (bootstrapping stops at each inner episode's end, as ReLIC)."
+            )
+        if isinstance(partial_updates, bool) or not isinstance(partial_updates, (int, np.integer)) or partial_updates < 0:
+            raise ValueError(f"partial_updates must be an integer >= 0, got {partial_updates!r}.")
+        if n_steps % (partial_updates + 1) != 0:
+            raise ValueError(
+                f"partial_updates={partial_updates} splits a rollout into {partial_updates + 1} equal parts, but "
+                f"n_steps={n_steps} is not a multiple of {partial_updates + 1}: pick n_steps or partial_updates so "
+                "that it is (the paper: n_steps=4096, partial_updates=15, an update every 256 steps)."
+            )
+        if init_from is not None and not isinstance(init_from, (str, os.PathLike)):
+            raise ValueError(f"init_from must be the path of a saved MemoPPO model (a string), got {init_from!r}.")
+        self.gae_boundary, self.partial_updates = gae_boundary, int(partial_updates)
+        self.init_from = None if init_from is None else str(init_from)
+        #: With ``init_from``: the checkpoint, and which parameters were loaded, stayed fresh or were skipped.
+        self.init_report: dict[str, Any] | None = None
+        self._last_update_step = 0  # rollout step of the last (partial) update
+        self._n_partial_updates = 0
         if old_policy not in OLD_POLICY_MODES:
             raise ValueError(f"Unknown old_policy {old_policy!r}: use one of {OLD_POLICY_MODES}.")
         self.old_policy = old_policy
@@ -190,6 +245,8 @@ class MemoPPO(RecurrentPPO):
         )
         if _init_setup_model:
             self._setup_model()
+            if self.init_from is not None:
+                self.init_from_checkpoint(self.init_from)
 
     # ------------------------------------------------------------------ setup
     @staticmethod
@@ -239,6 +296,11 @@ class MemoPPO(RecurrentPPO):
                 "batch_size=1 with normalize_advantage=True normalises the advantage of one transition (its std is "
                 "NaN): use batch_size >= 2, or normalize_advantage=False."
             )
+        if self.normalize_advantage and total == 1:
+            raise ValueError(
+                "n_steps * n_envs = 1 with normalize_advantage=True normalises the advantage of one transition (its "
+                "std is NaN): use n_steps >= 2 or more envs, or normalize_advantage=False."
+            )
         if self.batch_size > total:
             # As PPO and RecurrentPPO: a minibatch larger than the rollout is the whole rollout.
             warnings.warn(
@@ -270,6 +332,7 @@ class MemoPPO(RecurrentPPO):
             chunk_len=chunk_len,
             prefix=self.train_prefix,
             prefix_grad_segments=None if self.train_prefix == "window" else self.prefix_grad_segments,
+            gae_boundary=self.gae_boundary,
         )
         self.rollout_buffer.fresh_states = self.policy.initial_state
         self._last_lstm_states = self.policy.initial_state(self.n_envs)
@@ -279,6 +342,76 @@ class MemoPPO(RecurrentPPO):
             if isinstance(self.clip_range_vf, (float, int)):
                 assert self.clip_range_vf > 0, "`clip_range_vf` must be positive, pass `None` to deactivate vf clipping"
             self.clip_range_vf = FloatSchedule(self.clip_range_vf)
+
+    def init_from_checkpoint(self, path: str | os.PathLike) -> dict[str, Any]:
+        """
+        Copy a saved MemoPPO model's weights into this one (``init_from``): all of the memory core's, which must fit,
+        and the rest of the policy's where the shapes match. The optimizer state, the trial history and any
+        ``VecNormalize`` statistics are not copied.
+
+        :param path: The saved model (``.zip`` may be left out, as for :meth:`load`).
+        :return: :attr:`init_report`: the checkpoint and the variant it was trained as, and the parameter names
+            ``loaded``, ``fresh`` (not in the checkpoint), ``shape_differs`` (outside the memory core: kept fresh)
+            and ``unused`` (in the checkpoint only).
+        """
+        from stable_baselines3.common.save_util import load_from_zip_file
+
+        file = Path(path)
+        if not file.is_file() and not file.with_name(file.name + ".zip").is_file():
+            raise FileNotFoundError(f"init_from={str(path)!r}: no such file (nor {file.name}.zip): pass a model.save() path.")
+        data, params, _ = load_from_zip_file(
+            path, device=self.device, custom_objects={"learning_rate": 0.0, "lr_schedule": None}
+        )
+        policy_class = data.get("policy_class") if data else None
+        if (
+            not params
+            or "policy" not in params
+            or (isinstance(policy_class, type) and not issubclass(policy_class, MemoActorCriticPolicy))
+        ):
+            held = policy_class.__name__ if isinstance(policy_class, type) else "no MemoPPO policy"
+            raise ValueError(f"init_from={str(path)!r} holds {held}, not a MemoPPO model: pass a MemoPPO.save() file.")
+        source, target = params["policy"], self.policy.state_dict()
+        memory_kwargs = (data.get("policy_kwargs") or {}).get("memory_kwargs") or {}
+
+        def in_core(name: str) -> bool:
+            return name.split(".")[0] in ("memory", "memory_in", "critic_memory", "critic_memory_in")
+
+        differ = sorted(k for k in source.keys() & target.keys() if source[k].shape != target[k].shape)
+        unused = sorted(k for k in source if k not in target)
+        misfits = [
+            f"{k}: checkpoint {tuple(source[k].shape)}, this model {tuple(target[k].shape)}" for k in differ if in_core(k)
+        ]
+        misfits += [f"{k}: in the checkpoint only" for k in unused if in_core(k)]
+        fresh = [k for k in target if k not in source]
+        if misfits:
+            missing = [k for k in fresh if in_core(k)]
+            raise ValueError(
+                f"init_from={str(path)!r}: the checkpoint's memory core does not fit this model's. Mismatched "
+                "parameters:\n  "
+                + "\n  ".join(misfits)
+                + (f"\nMissing from the checkpoint: {', '.join(missing)}" if missing else "")
+                + f"\nThe checkpoint's memory_kwargs: {memory_kwargs}. Use its d_model, n_layers, n_heads, d_ff and mlp, "
+                "and its shared_memory, in policy_kwargs."
+            )
+        loaded = [k for k in target if k in source and k not in differ]
+        self.policy.load_state_dict({k: source[k] for k in loaded}, strict=False)
+        self.init_report = dict(
+            checkpoint=str(path),
+            variant=memory_kwargs.get("variant"),
+            loaded=loaded,
+            fresh=fresh,
+            shape_differs=differ,
+            unused=unused,
+        )
+        if self.verbose >= 1:
+            print(
+                f"MemoPPO: initialised from {str(path)!r} (variant {memory_kwargs.get('variant')!r}): "
+                f"loaded {len(loaded)} parameters: {', '.join(loaded)}; "
+                f"fresh (not in the checkpoint): {', '.join(fresh) or 'none'}; "
+                f"fresh (shape differs): {', '.join(differ) or 'none'}; "
+                f"unused (in the checkpoint only): {', '.join(unused) or 'none'}."
+            )
+        return self.init_report
 
     def _warn_about_gradients(self, uses_summaries: bool, l_seg: int, chunk_len: int) -> None:
         if not uses_summaries:
@@ -305,6 +438,7 @@ class MemoPPO(RecurrentPPO):
         assert isinstance(rollout_buffer, MemoRolloutBuffer)
         self.policy.set_training_mode(False)
         n_steps = 0
+        self._last_update_step = 0
         rollout_buffer.reset()
         if self.use_sde:
             self.policy.reset_noise(env.num_envs)
@@ -316,8 +450,8 @@ class MemoPPO(RecurrentPPO):
             if self.use_sde and self.sde_sample_freq > 0 and n_steps % self.sde_sample_freq == 0:
                 self.policy.reset_noise(env.num_envs)
             self._check_finite(self._last_obs)
-            if self.train_prefix == "state" and n_steps % rollout_buffer.chunk_len == 0:
-                rollout_buffer.chunk_states[n_steps] = state.clone()
+            if self.train_prefix == "state" and (n_steps % rollout_buffer.chunk_len == 0 or n_steps == self._last_update_step):
+                rollout_buffer.chunk_states[n_steps] = state.clone()  # a partial update's rows start here too
 
             with th.no_grad():
                 obs_tensor = obs_as_tensor(self._last_obs, self.device)
@@ -344,12 +478,18 @@ class MemoPPO(RecurrentPPO):
             if isinstance(self.action_space, spaces.Discrete):
                 actions = actions.reshape(-1, 1)
 
+            # TrialWrapper reports an inner episode ending on this step; with gae_boundary="inner_episode" it is
+            # terminal for the returns, so a trial cut off on it has nothing to bootstrap from either (the
+            # terminal observation is the next episode's first).
+            inner_ends = np.array(["inner_episode" in info for info in infos], dtype=bool)
+            stops_at_inner_ends = self.gae_boundary == "inner_episode"
             # Bootstrap on time-outs: the terminal observation is step t+1 of the trial, after this step's state.
             for idx, done_ in enumerate(dones):
                 if (
                     done_
                     and infos[idx].get("terminal_observation") is not None
                     and infos[idx].get("TimeLimit.truncated", False)
+                    and not (stops_at_inner_ends and inner_ends[idx])
                 ):
                     self._check_finite(_batch_of_one(infos[idx]["terminal_observation"]), env_idx=idx)
                     terminal_obs = self.policy.obs_to_tensor(infos[idx]["terminal_observation"])[0]
@@ -358,9 +498,14 @@ class MemoPPO(RecurrentPPO):
                         terminal_value = self.policy.predict_values(terminal_obs, state.select([idx]), no_reset)[0]
                     rewards[idx] += self.gamma * terminal_value.item()
 
+            rollout_buffer.mark_inner_episode_ends(inner_ends)
             rollout_buffer.add(self._last_obs, actions, rewards, self._last_episode_starts, values, log_probs)
             self._last_obs = new_obs
             self._last_episode_starts = dones
+            if self.partial_updates and n_steps % self.partial_update_interval == 0 and n_steps < n_rollout_steps:
+                state = self._partial_update(n_steps, state)
+                if self.use_sde:
+                    self.policy.reset_noise(env.num_envs)  # the noise was drawn from the pre-update std
 
         self._check_finite(new_obs)  # bootstrapped from below: checked like every acted-on observation
         with th.no_grad():
@@ -393,12 +538,55 @@ class MemoPPO(RecurrentPPO):
     # ------------------------------------------------------------------ 2. update, 3. history and refresh
     def train(self) -> None:
         """RecurrentPPO's PPO update (its loss, unchanged) over trial rows, then the history update and refresh."""
+        self.rollout_buffer.set_loss_range(0, self.rollout_buffer.buffer_size)  # the rollout end's update is full
+        self._ppo_update()
+        self._advance_history()
+        if self.refresh:
+            self.refresh_memory()
+
+    @property
+    def partial_update_interval(self) -> int:
+        """Rollout steps between two updates (``n_steps`` without partial updates)."""
+        return self.n_steps // (self.partial_updates + 1)
+
+    def _partial_update(self, t: int, state: MemoStates) -> MemoStates:
+        """
+        A partial update after ``t`` steps of the rollout: PPO on the steps since the previous update, whose rows
+        keep their trial prefix, then the refresh from the history and the rollout so far. Returns the state.
+        """
+        buffer = self.rollout_buffer
+        self._check_finite(self._last_obs)
+        with th.no_grad():
+            # As at the rollout end: the next observation's value on a copy of the state, with the pre-update weights.
+            episode_starts = th.tensor(self._last_episode_starts, dtype=th.bool, device=self.device)
+            values = self.policy.predict_values(obs_as_tensor(self._last_obs, self.device), state.clone(), episode_starts)
+        buffer.compute_returns_and_advantage(last_values=values, dones=self._last_episode_starts, n_steps=t)
+        buffer.set_loss_range(self._last_update_step, t)
+        self._last_lstm_states = state
+        self._ppo_update(partial=True)
+        if self.refresh:
+            self._refresh_within_rollout(t)
+        self._last_update_step = t
+        self._n_partial_updates += 1
+        self.logger.record("train/partial_updates", self._n_partial_updates)
+        self.policy.set_training_mode(False)
+        return self._last_lstm_states
+
+    def _ppo_update(self, partial: bool = False) -> None:
+        """One PPO update over the buffer's loss range (see ``train`` and ``_partial_update``)."""
+        buffer = self.rollout_buffer
         if self.train_prefix == "window":
             self._set_windows()
         if self.old_policy == "update":
             self.policy.fix_segment_lengths()
-            if self.policy.memory_config.randomises_segments:
-                self._recompute_old_policy()  # otherwise the acting log-probs are already the update's
+            # After partial updates, the steps acted before the last one have older weights' log-probabilities and
+            # values: the full update recomputes them (and the advantages from those values), as ReLIC refreshes its
+            # values. Otherwise, without segment randomisation, the acting ones are already the update's.
+            stale = self.partial_updates > 0 and not partial
+            if self.policy.memory_config.randomises_segments or stale:
+                self._recompute_old_policy()
+                if stale:
+                    buffer.recompute_returns_and_advantage()
         grad_norms: dict[str, list[float]] = {}
         hook = self.policy.optimizer.register_step_pre_hook(lambda *_: self._note_grad_norms(grad_norms))
         try:
@@ -408,9 +596,6 @@ class MemoPPO(RecurrentPPO):
             self.policy.release_segment_lengths()
         for group, norms in grad_norms.items():
             self.logger.record(f"train/grad_norm/{group}", float(np.mean(norms)))
-        self._advance_history()
-        if self.refresh:
-            self.refresh_memory()
 
     def _note_grad_norms(self, grad_norms: dict[str, list[float]]) -> None:
         """
@@ -507,12 +692,52 @@ class MemoPPO(RecurrentPPO):
         self.refresh_seconds += elapsed
         self.logger.record("memory/refresh_s", elapsed)
 
+    def _refresh_within_rollout(self, t: int) -> None:
+        """
+        The refresh after a partial update: every ongoing trial re-encoded with the new weights from its history
+        and the rollout's first ``t`` steps (the history takes the rollout only at its end). With
+        ``train_prefix="window"`` the next update's window states are rebuilt on the way, as ``refresh_memory`` does.
+        """
+        start = time.perf_counter()
+        buffer = self.rollout_buffer
+        started = buffer.episode_starts[:t] > 0.5  # (t, n_envs) trial starts in this rollout
+        from_history = ~started.any(axis=0)  # the trial in progress began before this rollout
+        ongoing = [e for e in range(self.n_envs) if not self._last_episode_starts[e]]
+        trials = {}
+        for e in ongoing:
+            if from_history[e]:
+                part = _env_steps(buffer.observations, 0, t, e)
+                trials[e] = _join(self.trial_history.get(e), part) if self.trial_history.lengths[e] > 0 else part
+            else:
+                trials[e] = _env_steps(buffer.observations, int(np.flatnonzero(started[:, e])[-1]), t, e)
+        scratch = ongoing
+        if self.train_prefix == "window":
+            starts = self._window_starts(buffer.episode_starts[0] < 0.5)
+            windowed = np.flatnonzero(starts > 0).tolist()
+            window_states = self.policy.initial_state(self.n_envs)
+            if windowed:
+                window_states.assign(windowed, self.rebuild_state(windowed, starts[windowed]))
+            self._window_stash = (starts, window_states if windowed else None)
+            resumed = [e for e in ongoing if from_history[e] and starts[e] > 0]
+            scratch = [e for e in ongoing if e not in resumed]
+            if resumed:
+                rebuilt = self.rebuild_state(
+                    resumed, start_states=window_states, starts=starts, trials=[trials[e] for e in resumed]
+                )
+                self._last_lstm_states.assign(resumed, rebuilt)
+        if scratch:
+            self._last_lstm_states.assign(scratch, self.rebuild_state(scratch, trials=[trials[e] for e in scratch]))
+        elapsed = time.perf_counter() - start
+        self.refresh_seconds += elapsed
+        self.logger.record("memory/partial_refresh_s", elapsed)
+
     def rebuild_state(
         self,
         envs: list[int],
         steps: np.ndarray | None = None,
         start_states: MemoStates | None = None,
         starts: np.ndarray | None = None,
+        trials: list[np.ndarray | dict[str, np.ndarray]] | None = None,
     ) -> MemoStates:
         """
         The acting state of the given envs, rebuilt from their trial history.
@@ -522,13 +747,17 @@ class MemoPPO(RecurrentPPO):
         :param start_states: Continue from these states (one row per env of the VecEnv, not per ``envs``),
             which hold the first ``starts[e]`` history steps of env ``e``; ``None``: from the trial's first step.
         :param starts: ``(n_envs,)`` history steps already in ``start_states`` (segment boundaries).
+        :param trials: The envs' trial observations to rebuild from, one per ``envs`` (default: their trial
+            history; a partial update's refresh adds the rollout so far).
         :return: Their state (one row per env, in order) after those steps.
         """
-        lengths = np.array([int(self.trial_history.lengths[e]) for e in envs])
+        if trials is None:
+            trials = [self.trial_history.get(e) for e in envs]
+        lengths = np.array([_n_steps(trial) for trial in trials])
         if steps is not None:
             lengths = np.minimum(lengths, np.asarray(steps))
         begin = np.zeros(len(envs), dtype=np.int64) if starts is None else np.asarray(starts)[envs]
-        trials = tuple(_steps(self.trial_history.get(e), int(b), int(n)) for e, b, n in zip(envs, begin, lengths, strict=True))
+        trials = tuple(_steps(trial, int(b), int(n)) for trial, b, n in zip(trials, begin, lengths, strict=True))
         obs = obs_as_tensor(pad_rows(trials, int((lengths - begin).max())), self.device)
         init = None if start_states is None else start_states.select(envs)
         return self.policy.states_from_rows(obs, th.as_tensor(lengths - begin, device=self.device), init)
@@ -602,3 +831,17 @@ def _batch_of_one(obs: np.ndarray | dict[str, np.ndarray]) -> np.ndarray | dict[
 def _steps(obs: np.ndarray | dict[str, np.ndarray], begin: int, end: int) -> np.ndarray | dict[str, np.ndarray]:
     """Steps ``[begin, end)`` of an array-or-dict trial."""
     return {key: value[begin:end] for key, value in obs.items()} if isinstance(obs, dict) else obs[begin:end]
+
+
+def _env_steps(obs: np.ndarray | dict[str, np.ndarray], begin: int, end: int, env: int) -> np.ndarray | dict[str, np.ndarray]:
+    """Steps ``[begin, end)`` of one env of ``(n_steps, n_envs, ...)`` rollout observations."""
+    return {key: value[begin:end, env] for key, value in obs.items()} if isinstance(obs, dict) else obs[begin:end, env]
+
+
+def _join(a: np.ndarray | dict[str, np.ndarray], b: np.ndarray | dict[str, np.ndarray]) -> np.ndarray | dict[str, np.ndarray]:
+    """Two array-or-dict pieces of a trial, one after the other."""
+    return {key: np.concatenate([a[key], b[key]]) for key in a} if isinstance(a, dict) else np.concatenate([a, b])
+
+
+def _n_steps(obs: np.ndarray | dict[str, np.ndarray]) -> int:
+    return len(next(iter(obs.values()))) if isinstance(obs, dict) else len(obs)

@@ -11,6 +11,7 @@ import numpy as np
 Variant = Literal["memo", "rmt", "fct"]
 VARIANTS: tuple[str, ...] = ("memo", "rmt", "fct")
 MLP_KINDS: tuple[str, ...] = ("gelu", "gated")
+FCT_POSITIONS: tuple[str, ...] = ("trial", "paper")
 
 
 @dataclass
@@ -43,14 +44,25 @@ class MemoConfig:
         ``1 / (1 - depth_dropout)`` so that train and eval residual magnitudes match.
     :param inter_episode_attention: ``False`` is the no-IEA baseline (``fct`` only): a token
         attends only to tokens of its own inner episode within the trial.
-    :param tbptt_segments: If set to ``k``, gradients flow through at most ``k`` segments of memory:
-        the memory is detached every ``k`` segments (truncated BPTT with ``k1 = k2 = k``, the
-        paper's AC-TBTT baseline). ``None`` keeps gradients through every summary.
+    :param tbptt_segments: If set to ``k``, truncated BPTT over a sliding window of ``k`` segments (the
+        paper's AC-TBTT baseline, ``k=2``): a loss in segment ``j`` reaches the summaries of segments
+        ``j-k..j-1`` and its own segment, and nothing older. The forward values are unchanged; the
+        training forward costs up to ``k+1`` times as much (see :meth:`~sb3_memo.memory.MemoTransformer.forward_trials`).
+        ``None`` keeps gradients through every summary.
     :param direct_kv: Ablation: use the summary queries' per-layer KV directly as memory instead
-        of re-encoding the summaries through the stack (memo and rmt).
+        of re-encoding the summaries through the stack (memo and rmt). Positions then follow the
+        interleaved stream, as in the paper's appendix: observation ``t`` of segment ``n`` sits at
+        ``t + n*l_sum`` and the queries right after their segment's last observation.
     :param stream_window: Streaming KV budget ``T`` for acting. Memo keeps the newest
         ``T - l_seg`` memory tokens plus the current segment; fct keeps the newest ``T`` tokens.
         Positions are not re-indexed. ``None`` keeps everything.
+    :param fct_positions: Position scheme of ``variant="fct"``. ``"trial"`` (the default) is RoPE over the
+        trial step, the rule Memo's own positions follow. ``"paper"`` is the paper's FCT (its hyperparameter
+        table): one learned attention-sink key per layer (value zero) that every query attends to, a learned
+        absolute embedding of the within-episode step added to the input tokens, and RoPE over the inner-episode
+        index. It reads the inner-episode starts (``inner_episode_start(s)``) and needs ``max_episode_steps``.
+    :param max_episode_steps: Size of the within-episode position table of ``fct_positions="paper"``: the
+        longest inner episode (without inner-episode starts, the longest trial). Longer episodes raise an error.
     :param rope_base: RoPE frequency base.
     :param norm_eps: RMSNorm epsilon.
     """
@@ -70,6 +82,8 @@ class MemoConfig:
     tbptt_segments: int | None = None
     direct_kv: bool = False
     stream_window: int | None = None
+    fct_positions: str = "trial"
+    max_episode_steps: int | None = None
     rope_base: float = 10000.0
     norm_eps: float = 1e-6
 
@@ -80,7 +94,9 @@ class MemoConfig:
     def paper(cls, **overrides: Any) -> MemoConfig:
         """
         The paper's preset: 4 layers, 8 heads, ``d_model=256``, gated MLP of 1024, ``l_seg=256``, ``l_sum=32``,
-        segment randomisation of ±20 % and depth dropout of 0.1 (the paper's hyperparameter table).
+        segment randomisation of ±20 % and depth dropout of 0.1 (the paper's hyperparameter table). Its FCT
+        baseline also needs ``variant="fct", fct_positions="paper", max_episode_steps=...`` (the default FCT
+        positions are ``"trial"``; the guide's memory page says why).
 
         :param overrides: Fields to change, e.g. ``variant="fct"``.
         :return: The validated config.
@@ -98,6 +114,16 @@ class MemoConfig:
     @property
     def uses_summaries(self) -> bool:
         return self.variant != "fct"
+
+    @property
+    def attention_sink(self) -> bool:
+        """Whether every layer has a learned attention-sink key (``fct_positions="paper"``)."""
+        return self.variant == "fct" and self.fct_positions == "paper"
+
+    @property
+    def uses_inner_episodes(self) -> bool:
+        """Whether the core reads the inner-episode starts (no-IEA masks, or the paper FCT's positions)."""
+        return not self.inter_episode_attention or self.attention_sink
 
     @property
     def randomises_segments(self) -> bool:
@@ -134,7 +160,7 @@ class MemoConfig:
     def _validate_types(self) -> None:
         # bool is an int subclass and numpy ints are not: check what torch's shapes will accept.
         integers = ("d_model", "n_layers", "n_heads", "d_ff", "l_seg", "l_sum")
-        optional_integers = ("tbptt_segments", "stream_window")
+        optional_integers = ("tbptt_segments", "stream_window", "max_episode_steps")
         for name in integers + optional_integers:
             value = getattr(self, name)
             if value is None and name in optional_integers:
@@ -203,6 +229,7 @@ class MemoConfig:
             raise ValueError(f"tbptt_segments must be >= 1 or None, got {self.tbptt_segments}.")
         if self.direct_kv and not self.uses_summaries:
             raise ValueError("direct_kv is an ablation of the summary re-encoding: use it with variant 'memo' or 'rmt'.")
+        self._validate_fct_positions()
         if self.stream_window is not None:
             if self.variant == "rmt":
                 raise ValueError("stream_window applies to 'memo' and 'fct'; rmt already holds a constant memory.")
@@ -213,3 +240,25 @@ class MemoConfig:
                     f"stream_window={self.stream_window} <= l_seg={self.l_seg} leaves no room for memory: "
                     f"use stream_window > l_seg, e.g. l_seg + k * l_sum (the paper uses 1024 = 24 * 32 + 256)."
                 )
+
+    def _validate_fct_positions(self) -> None:
+        if not isinstance(self.fct_positions, str) or self.fct_positions not in FCT_POSITIONS:
+            raise ValueError(f"Unknown fct_positions {self.fct_positions!r}: use one of {FCT_POSITIONS}.")
+        if self.fct_positions == "paper":
+            if self.variant != "fct":
+                raise ValueError(
+                    f"fct_positions='paper' is the full-context baseline's position scheme, but variant={self.variant!r}: "
+                    "set variant='fct' or keep fct_positions='trial'."
+                )
+            if self.max_episode_steps is None:
+                raise ValueError(
+                    "fct_positions='paper' learns an embedding per within-episode step and needs its size: "
+                    "set max_episode_steps to the longest inner episode (e.g. the env's time limit)."
+                )
+            if self.max_episode_steps < 1:
+                raise ValueError(f"max_episode_steps must be >= 1, got {self.max_episode_steps}.")
+        elif self.max_episode_steps is not None:
+            raise ValueError(
+                f"max_episode_steps={self.max_episode_steps} is only used by fct_positions='paper': "
+                "set variant='fct', fct_positions='paper', or leave max_episode_steps=None."
+            )

@@ -7,9 +7,12 @@ Layout of the slot axis, per layer and env::
 
 The segment region comes first so that the slots worth attending to are always the prefix
 ``[0, seg_capacity + max(mem_len))``, whatever each env's memory length. ``fct`` has no segment
-region: every token goes to the memory ring. A memory token with trial-global index ``g`` lives in
-ring slot ``g % mem_capacity``; with a streaming budget the ring is exactly the budget, so writing
-the newest token evicts the oldest, and positions are never re-indexed.
+region: every token goes to the memory ring, after one attention-sink slot with
+``fct_positions="paper"`` (rewritten from the weights at every step, never masked).
+
+A memory token with trial-global index ``g`` lives in ring slot ``g % mem_capacity``; with a
+streaming budget the ring is exactly the budget, so writing the newest token evicts the oldest, and
+positions are never re-indexed.
 """
 
 from __future__ import annotations
@@ -25,19 +28,20 @@ class MemoState:
     """
     Preallocated per-env memory and segment KV, with valid lengths.
 
-    Resets only change lengths: stale keys stay in place but are masked out, because a zeroed key
-    would still receive softmax weight. It holds exactly the memory tokens plus the current
+    Validity comes from the lengths alone: slots past them are masked out (a zeroed key would still
+    receive softmax weight), and a reset zeroes a row's slots only so that nothing non-finite stays
+    behind. It holds exactly the memory tokens plus the current
     segment, never a per-step history. Create one with :meth:`zeros`.
 
     :param config: The memory config the state belongs to.
     :param k: ``(n_layers, B, n_heads, slots, head_dim)`` keys (RoPE already applied).
     :param v: Matching values.
     :param counters: Per-env ``(B,)`` integer tensors: ``seg_len``, ``mem_len``, ``mem_written``,
-        ``n_segments``, ``trial_step`` and ``episode``.
+        ``n_segments``, ``trial_step``, ``episode`` and ``episode_step``.
     :param slot_episode: ``(B, slots)`` inner-episode id per slot, only for the no-IEA baseline.
     """
 
-    COUNTERS: tuple[str, ...] = ("seg_len", "mem_len", "mem_written", "n_segments", "trial_step", "episode")
+    COUNTERS: tuple[str, ...] = ("seg_len", "mem_len", "mem_written", "n_segments", "trial_step", "episode", "episode_step")
 
     def __init__(
         self,
@@ -51,15 +55,21 @@ class MemoState:
         self.k, self.v = k, v
         # seg_len: obs tokens in the current segment; mem_len: memory tokens held;
         # mem_written: memory tokens written this trial (ring pointer, and fct's trial step);
-        # n_segments: segments closed this trial (positions use it, not mem_len, so streaming never re-indexes).
+        # n_segments: segments closed this trial (positions use it, not mem_len, so streaming never re-indexes);
+        # episode: inner episodes started this trial; episode_step: steps taken in the current inner episode
+        # (both only kept by configs that read inner-episode starts).
         self.seg_len, self.mem_len, self.mem_written = counters["seg_len"], counters["mem_len"], counters["mem_written"]
         self.n_segments, self.trial_step, self.episode = counters["n_segments"], counters["trial_step"], counters["episode"]
+        self.episode_step = counters["episode_step"]
         self.slot_episode = slot_episode
 
     # ------------------------------------------------------------------ construction
     @staticmethod
     def seg_capacity_for(config: MemoConfig) -> int:
-        return config.l_seg + config.l_sum if config.uses_summaries else 0
+        """Slots before the memory ring: the segment region (memo, rmt) or fct's attention sink (if any)."""
+        if config.uses_summaries:
+            return config.l_seg + config.l_sum
+        return 1 if config.attention_sink else 0
 
     @staticmethod
     def mem_capacity_for(config: MemoConfig, max_steps: int | None = None) -> int:
@@ -148,14 +158,19 @@ class MemoState:
     # ------------------------------------------------------------------ updates
     def reset(self, mask: th.Tensor) -> None:
         """
-        Start a new trial for the envs where ``mask`` is true (lengths only; see the class doc).
+        Start a new trial for the envs where ``mask`` is true.
+
+        The lengths go to zero, which masks every slot; the slots are zeroed too, because a masked
+        NaN or inf (from a corrupt observation before the reset) still gives ``0 * nan`` in attention.
 
         :param mask: ``(B,)`` boolean.
         """
         if mask.any():
-            keep = ~mask.to(device=self.device, dtype=th.bool)
+            mask = mask.to(device=self.device, dtype=th.bool)
             for name in self.COUNTERS:
-                getattr(self, name).mul_(keep)
+                getattr(self, name).mul_(~mask)
+            self.k[:, mask] = 0
+            self.v[:, mask] = 0
 
     def grow_memory(self, min_capacity: int, exact: bool = False) -> None:
         """

@@ -11,6 +11,13 @@ through the stack as memory tokens, and the segment's raw observations are dropp
     summary query k                    n*l_sum + s + k (s: this segment's length)
     re-encoded new summary k           n*l_sum + k     (rmt: k)
 
+``direct_kv`` has no re-encoding, so its memory keeps the queries' positions; every token then sits at
+its place in the interleaved stream of observations and queries (the paper's direct-KV appendix):
+observation ``t`` (trial step) of segment ``n`` at ``t + n*l_sum``, query ``k`` at ``t_end + n*l_sum + k``
+(``t_end``: the step after the segment's last). ``fct`` with ``fct_positions="paper"`` rotates by the
+inner-episode index instead, adds a learned embedding of the within-episode step to the input, and
+gives every layer a learned attention-sink key.
+
 ``step`` and ``forward_trials`` share one block stack; they differ only in their
 :class:`~sb3_memo.memory.layers.KVSource`. Every mask is explicit and bottom-right aligned.
 """
@@ -129,7 +136,6 @@ class _Chunk:
     query_id: int | None = None  # direct_kv: the block the queries' KV becomes
     obs_id: int | None = None  # fct: the block the chunk's KV becomes
     summaries: bool = False  # the query outputs are the next chunk's pending summaries
-    detach: bool = False  # tbptt: the memory is detached after this chunk
 
 
 @dataclass
@@ -151,7 +157,36 @@ class _Plan:
     n: th.Tensor | None = None
     j: th.Tensor | None = None
     trial_step: th.Tensor | None = None
-    episode: th.Tensor | None = None
+    episode: th.Tensor | None = None  # (B, T) inner-episode index of each step (configs reading inner starts)
+    episode_step: th.Tensor | None = None  # (B, T) within-episode step (fct_positions="paper")
+    end_episode_step: th.Tensor | None = None  # (B,) steps taken in the inner episode after the row
+
+
+@dataclass
+class _Graph:
+    """The memory one autograd graph of a training forward carries (several under ``tbptt_segments``)."""
+
+    kv: dict[int, tuple[list[th.Tensor], list[th.Tensor]]]  # memory block id -> per-layer keys and values
+    summaries: th.Tensor | None = None  # the last closed segment's summaries, re-encoded in the next chunk
+
+    def detached(self) -> _Graph:
+        """A graph with the same memory values and no gradient path into them."""
+        kv = {block: ([k.detach() for k in ks], [v.detach() for v in vs]) for block, (ks, vs) in self.kv.items()}
+        return _Graph(kv, None if self.summaries is None else self.summaries.detach())
+
+
+class _RngState:
+    """The random state of the CPU and of ``device``, to replay the same dropout draws."""
+
+    def __init__(self, device: th.device) -> None:
+        self.device = device
+        self.cpu = th.get_rng_state()
+        self.cuda = th.cuda.get_rng_state(device) if device.type == "cuda" else None
+
+    def restore(self) -> None:
+        th.set_rng_state(self.cpu)
+        if self.cuda is not None:
+            th.cuda.set_rng_state(self.cuda, self.device)
 
 
 def _head(t: th.Tensor, rows: int) -> th.Tensor:
@@ -186,6 +221,13 @@ class MemoTransformer(nn.Module):
         self.blocks = nn.ModuleList(Block(config) for _ in range(config.n_layers))
         self.norm = RMSNorm(config.d_model, config.norm_eps)
         self.summary_queries = nn.Parameter(th.randn(config.l_sum, config.d_model) * 0.02) if config.uses_summaries else None
+        self.episode_position: nn.Embedding | None = None
+        self.attention_sink: nn.Parameter | None = None
+        if config.attention_sink:
+            self.episode_position = nn.Embedding(config.max_episode_steps, config.d_model)
+            # One key per layer and head, unrotated; its value is zero (as in the official code), so attending
+            # to it only takes weight away from the real tokens. Zero init as there: the sink starts at logit 0.
+            self.attention_sink = nn.Parameter(th.zeros(config.n_layers, config.n_heads, config.head_dim))
         self.apply(self._init_weights)
 
     @staticmethod
@@ -194,6 +236,8 @@ class MemoTransformer(nn.Module):
             nn.init.normal_(module.weight, std=0.02)
             if module.bias is not None:
                 nn.init.zeros_(module.bias)
+        elif isinstance(module, nn.Embedding):
+            nn.init.normal_(module.weight, std=0.02)
 
     def initial_state(self, batch_size: int, device: th.device | str | None = None, max_steps: int | None = None) -> MemoState:
         """
@@ -236,11 +280,38 @@ class MemoTransformer(nn.Module):
                 x = block(x, cos, sin, mask, kvs[i], scale)
         return self.norm(x)
 
-    def _base_position(self, n_segments: th.Tensor) -> th.Tensor:
-        """Position of the first observation of the current segment."""
+    def _base_position(self, n_segments: th.Tensor, segment_start: th.Tensor | None) -> th.Tensor:
+        """
+        Position of the first observation of the current segment.
+
+        :param n_segments: ``(B,)`` segments closed before it.
+        :param segment_start: ``(B,)`` its first trial step (read by ``direct_kv`` only, may be ``None`` otherwise).
+        """
+        if self.config.direct_kv:
+            return segment_start + n_segments * self.config.l_sum
         if self.config.variant == "rmt":
             return self.config.l_sum * (n_segments > 0).long()
         return n_segments * self.config.l_sum
+
+    def _episode_positions(self, inner_start: th.Tensor, state: MemoState) -> th.Tensor:
+        """
+        ``(B,)`` within-episode step of the tokens about to be stepped (``fct_positions="paper"``).
+
+        Checked before anything is written, so that a too-small table fails with the fix, not an index error.
+        """
+        pos = th.where(inner_start, 0, state.episode_step)
+        self._check_episode_positions(pos)
+        return pos
+
+    def _check_episode_positions(self, pos: th.Tensor) -> None:
+        limit = self.config.max_episode_steps
+        if pos.numel() > 0 and int(pos.max()) >= limit:
+            raise ValueError(
+                f"An inner episode reached step {int(pos.max())}, but max_episode_steps={limit} sizes the learned "
+                "within-episode positions of fct_positions='paper': raise max_episode_steps to the longest inner "
+                "episode, and pass the inner-episode starts (inner_episode_start / inner_episode_starts) if trials "
+                "chain several episodes."
+            )
 
     # ------------------------------------------------------------------ acting path
     @th.no_grad()
@@ -261,17 +332,29 @@ class MemoTransformer(nn.Module):
         :param x: ``(B, d_model)`` input tokens.
         :param state: The envs' state.
         :param episode_start: ``(B,)`` bool: the token is the first of a new trial (memory is reset first).
-        :param inner_episode_start: ``(B,)`` bool: the token starts an inner episode (used by no-IEA).
+        :param inner_episode_start: ``(B,)`` bool: the token starts an inner episode (read by no-IEA and
+            ``fct_positions="paper"``; ``None``: it does not).
         :return: ``(B, d_model)`` final-normed outputs.
         """
         cfg = self.config
         if episode_start is not None:
             state.reset(episode_start)
-        if state.slot_episode is not None and inner_episode_start is not None:
-            state.episode += inner_episode_start.to(state.device).long()
+        inner = None
+        if cfg.uses_inner_episodes:
+            inner = th.zeros(state.batch_size, dtype=th.bool, device=state.device)
+            if inner_episode_start is not None:
+                inner = inner_episode_start.to(state.device).bool().reshape(-1)
+        if cfg.attention_sink:
+            episode_pos = self._episode_positions(inner, state)
+            x = x + self.episode_position(episode_pos)
+            state.episode_step.copy_(episode_pos + 1)
+        if inner is not None:
+            state.episode += inner.long()
         S = state.seg_capacity
         if cfg.uses_summaries:
-            slot, positions = state.seg_len, self._base_position(state.n_segments) + state.seg_len
+            slot = state.seg_len
+            seg_start = state.trial_step - state.seg_len if cfg.direct_kv else None
+            positions = self._base_position(state.n_segments, seg_start) + state.seg_len
             attend_len = S + int(state.mem_len.max())
             ar = th.arange(attend_len, device=state.device)
             valid = (ar < state.seg_len[:, None] + 1) | ((ar >= S) & (ar < S + state.mem_len[:, None]))
@@ -279,13 +362,20 @@ class MemoTransformer(nn.Module):
             if cfg.memory_budget is None:
                 state.grow_memory(int(state.mem_written.max()) + 1)
             cap = state.mem_capacity
-            slot, positions = th.remainder(state.mem_written, cap), state.trial_step
+            slot = S + th.remainder(state.mem_written, cap)
+            positions = state.episode if cfg.attention_sink else state.trial_step
             held = th.clamp(state.mem_written + 1, max=cap)
-            attend_len = int(held.max())
-            valid = th.arange(attend_len, device=state.device) < held[:, None]
+            attend_len = S + int(held.max())
+            ar = th.arange(attend_len, device=state.device)
+            valid = ar < S + held[:, None]  # fct's S leading slots: the sink, never masked
+            if cfg.attention_sink:
+                # The sink's slot is rewritten from the weights, which change with every update.
+                state.k[:, :, :, 0] = self.attention_sink[:, None].to(state.k.dtype)
+                state.v[:, :, :, 0] = 0
         if state.slot_episode is not None:
             state.slot_episode[th.arange(state.batch_size, device=state.device), slot] = state.episode
-            valid = valid & (state.slot_episode[:, :attend_len] == state.episode[:, None])
+            same_episode = state.slot_episode[:, :attend_len] == state.episode[:, None]
+            valid = valid & (same_episode | (th.arange(attend_len, device=state.device) < S))
         slots = slot[:, None]
         row_index = CacheKV.row_index_for(state, slots)
         kvs: list[KVSource] = [CacheKV(state, i, slots, attend_len, row_index=row_index) for i in range(cfg.n_layers)]
@@ -319,7 +409,9 @@ class MemoTransformer(nn.Module):
         scratch = (ar >= l_seg) & (ar < S) & (ar - l_seg <= qk[:, None])  # (l_sum, K), causal among queries
         mask = held[:, None, None, :] | scratch[None, None]
         slots = (l_seg + qk).expand(b, l_sum)
-        query_pos = (self._base_position(n) + l_seg)[:, None] + qk
+        # At a close, trial_step and seg_len already count the segment's last observation.
+        seg_start = state.trial_step[rows] - state.seg_len[rows] if cfg.direct_kv else None
+        query_pos = (self._base_position(n, seg_start) + l_seg)[:, None] + qk
         row_index = CacheKV.row_index_for(state, slots, rows)
         kvs: list[KVSource] = [CacheKV(state, i, slots, attend_len, sub_rows, row_index) for i in range(cfg.n_layers)]
         summaries = self._run(self.summary_queries.expand(b, l_sum, -1), query_pos, mask, kvs)
@@ -392,6 +484,11 @@ class MemoTransformer(nn.Module):
         keeps the acting length ``l_seg``). The memory KV is carried from segment to segment
         rather than re-running the prefix.
 
+        With ``tbptt_segments=k`` a loss in segment ``j`` of the call (the state's in-progress segment counts as
+        the first) reaches segments ``j-k..j`` and nothing older, exactly: each segment's outputs come from a
+        graph that recomputes its ``k`` preceding segments from the memory before them, detached. This costs up
+        to ``k+1`` times the forward under autograd; without autograd (refresh) it is one plain run.
+
         A call is planned, then run. The plan (chunks, masks, positions, which memory each chunk
         sees) does not depend on the weights, so a caller that re-runs the same rows (PPO's epochs
         over one minibatch) can keep the plans in ``plan_cache`` and skip planning.
@@ -399,7 +496,8 @@ class MemoTransformer(nn.Module):
         :param x: ``(B, T, d_model)`` input tokens; row ``b`` holds ``lengths[b]`` valid steps.
         :param lengths: ``(B,)`` valid steps per row (default: all ``T``).
         :param state: Optional state the rows continue from (one env per row).
-        :param inner_episode_starts: ``(B, T)`` bool, inner-episode starts (used by no-IEA).
+        :param inner_episode_starts: ``(B, T)`` bool, inner-episode starts (read by no-IEA and
+            ``fct_positions="paper"``).
         :param segment_length: Override the segment length (default: :meth:`draw_segment_length`).
         :param return_state: Also build the :class:`MemoState` after the last valid step of each row.
         :param state_segment_length: Length at which the segment in progress in ``state`` closes
@@ -492,9 +590,11 @@ class MemoTransformer(nn.Module):
         n = state.n_segments.clone() if state is not None else zeros.clone()
         t0 = state.trial_step.clone() if state is not None else zeros.clone()
         episode = None
-        if not cfg.inter_episode_attention:
-            starts = th.zeros(B, T, dtype=th.long, device=dev) if inner_episode_starts is None else inner_episode_starts.long()
-            episode = (state.episode[:, None] if state is not None else zeros[:, None]) + starts.cumsum(1)
+        if cfg.uses_inner_episodes:
+            starts = th.zeros(B, T, dtype=th.bool, device=dev) if inner_episode_starts is None else inner_episode_starts.bool()
+            episode = (state.episode[:, None] if state is not None else zeros[:, None]) + starts.long().cumsum(1)
+            if cfg.attention_sink:
+                plan.episode_step, plan.end_episode_step = self._plan_episode_steps(starts, lengths, state)
 
         memory, plan.prefix_valid = self._plan_memory_from_state(state, B, dev)
         start = zeros.clone()
@@ -520,6 +620,7 @@ class MemoTransformer(nn.Module):
                     tok_valid,
                     n[:b],
                     j[:b],
+                    (t0 + start - j)[:b],
                     seg_total[:b],
                     memory,
                     plan.prefix_valid if chunk_i == 0 else None,
@@ -532,14 +633,15 @@ class MemoTransformer(nn.Module):
             else:
                 steps = t0[:b, None] + start[:b, None] + p
                 tok_episode = None if episode is None else episode[:b].gather(1, src)
-                self._plan_full_context_chunk(chunk, tok_valid, steps, tok_episode, memory)
-                chunk.obs_id = memory.append(_MemoryBlock(tok_valid, steps, tok_episode))
+                mask_episode = None if cfg.inter_episode_attention else tok_episode
+                rope_positions = tok_episode if cfg.attention_sink else steps
+                self._plan_full_context_chunk(chunk, tok_valid, steps, rope_positions, mask_episode, memory)
+                chunk.obs_id = memory.append(_MemoryBlock(tok_valid, steps, mask_episode))
                 memory.add_total(clen[:b])
             rows, cols = tok_valid.nonzero(as_tuple=True)
             gather_index[rows, start[rows] + cols] = offset + rows * C + cols
             offset += b * C
             start = start + clen
-            chunk.detach = cfg.tbptt_segments is not None and (chunk_i + 1) % cfg.tbptt_segments == 0
             plan.chunks.append(chunk)
         plan.gather_index = gather_index
         plan.length_mask = (th.arange(T, device=dev) < lengths[:, None])[..., None]
@@ -552,6 +654,21 @@ class MemoTransformer(nn.Module):
         plan.memory, plan.pending, plan.last_chunk, plan.n, plan.j = memory, pending, last_chunk, n, j
         plan.trial_step, plan.episode = t0 + lengths, episode
         return plan
+
+    def _plan_episode_steps(
+        self, starts: th.Tensor, lengths: th.Tensor, state: MemoState | None
+    ) -> tuple[th.Tensor, th.Tensor]:
+        """``(B, T)`` within-episode step of every step of the rows, and ``(B,)`` the steps taken in the episode after them."""
+        B, T = starts.shape
+        t = th.arange(T, device=starts.device).expand(B, T)
+        last_start = th.where(starts, t, -1).cummax(dim=1).values
+        before = state.episode_step if state is not None else th.zeros(B, dtype=th.long, device=starts.device)
+        pos = th.where(last_start >= 0, t - last_start, before[:, None] + t)
+        self._check_episode_positions(pos[t < lengths[:, None]])
+        last = th.clamp(lengths - 1, min=0)[:, None]
+        end = th.where(lengths > 0, pos.gather(1, last)[:, 0] + 1, before)
+        # Padding past a row's length is never read, but must index the table.
+        return pos.clamp(max=self.config.max_episode_steps - 1), end
 
     def _plan_memory_from_state(self, state: MemoState | None, B: int, dev: th.device):
         """The memory metadata of an acting state (block 0), and which of its in-progress segment's slots are held."""
@@ -574,6 +691,7 @@ class MemoTransformer(nn.Module):
         tok_valid: th.Tensor,
         n: th.Tensor,
         j: th.Tensor,
+        seg_start: th.Tensor,
         seg_total: th.Tensor,
         memory: _TrainingMemory,
         prefix_valid: th.Tensor | None,
@@ -591,7 +709,7 @@ class MemoTransformer(nn.Module):
         B, C = tok_valid.shape
         dev = tok_valid.device
         p, qk = th.arange(C, device=dev), th.arange(l_sum, device=dev)
-        base = self._base_position(n)
+        base = self._base_position(n, seg_start)
         P = 0 if pending is None else l_sum
         positions = []
         if pending is not None:
@@ -652,9 +770,20 @@ class MemoTransformer(nn.Module):
         return memory.append(_MemoryBlock(valid[:, None].expand(-1, l_sum), index, k=new_k, v=new_v))
 
     def _plan_full_context_chunk(
-        self, chunk: _Chunk, tok_valid: th.Tensor, steps: th.Tensor, tok_episode: th.Tensor | None, memory: _TrainingMemory
+        self,
+        chunk: _Chunk,
+        tok_valid: th.Tensor,
+        steps: th.Tensor,
+        positions: th.Tensor,
+        tok_episode: th.Tensor | None,
+        memory: _TrainingMemory,
     ) -> None:
-        """Plan a chunk of fct: every earlier token is memory (windowed and episode-masked if configured)."""
+        """
+        Plan a chunk of fct: every earlier token is memory (windowed and episode-masked if configured).
+
+        ``steps`` are the tokens' trial steps (for the window), ``positions`` their RoPE positions, ``tok_episode``
+        their inner episode where attention is masked by episode (no-IEA).
+        """
         cfg = self.config
         B, C = tok_valid.shape
         p = th.arange(C, device=tok_valid.device)
@@ -673,8 +802,10 @@ class MemoTransformer(nn.Module):
         if key_episode is not None:
             mask = mask & (key_episode[:, None, :] == tok_episode[:, :, None])
         mask = mask | th.cat([th.zeros_like(mask[..., : mask.shape[-1] - C]), (p[:, None] == p[None, :]).expand(B, C, C)], -1)
+        if cfg.attention_sink:  # the sink is the first key (see _execute)
+            mask = nn.functional.pad(mask, (1, 0), value=True)
         chunk.mask = mask[:, None]
-        chunk.cos, chunk.sin = rope_angles(steps, cfg.head_dim, cfg.rope_base)
+        chunk.cos, chunk.sin = rope_angles(positions, cfg.head_dim, cfg.rope_base)
 
     # ------------------------------------------------------------------ training path: the run
     def _execute(
@@ -686,60 +817,96 @@ class MemoTransformer(nn.Module):
         return_state: bool,
         state_is_copy: bool = False,
     ) -> tuple[th.Tensor, MemoState | None]:
-        """Run a plan on rows sorted as planned: the weight-dependent part of :meth:`forward_trials`."""
-        cfg, l_sum, L = self.config, self.config.l_sum, self.config.n_layers
-        B, T, d = x.shape
-        # kv: memory block id -> per-layer keys and values
+        """
+        Run a plan on rows sorted as planned: the weight-dependent part of :meth:`forward_trials`.
+
+        With ``tbptt_segments=k`` under autograd, chunk ``c`` (the ``c``-th segment of the call) is run once
+        per graph that still needs it: graph ``g`` starts at chunk ``g`` from the memory so far, detached, and
+        runs to chunk ``g+k``, whose outputs it gives (graph 0 gives chunks ``0..k``). So a loss in chunk ``c``
+        reaches exactly the chunks ``c-k..c``. Every graph computes the same values, so which one feeds the
+        returned state does not matter.
+        """
+        cfg, d = self.config, x.shape[-1]
+        B, T = x.shape[:2]
+        if plan.episode_step is not None:
+            x = x + self.episode_position(plan.episode_step)
         kv, prefix_kv = self._state_kv(plan, state, copy=th.is_grad_enabled() and not state_is_copy)
-        outs, chunk_kv, summaries = [], [], None
-        for chunk in plan.chunks:
-            b, C, P = chunk.b, chunk.C, chunk.P
-            xc = _head(x, b).gather(1, chunk.src)
-            if cfg.uses_summaries:
-                parts = [_head(summaries, b)] if P else []
-                tokens = th.cat([*parts, xc, self.summary_queries.expand(b, l_sum, -1)], dim=1)
-            else:
-                tokens = xc
-            kvs = []
-            for i in range(L):
-                ks = [_head(kv[block][0][i], b) for block in chunk.blocks]
-                vs = [_head(kv[block][1][i], b) for block in chunk.blocks]
-                if chunk.prefix:
-                    ks.append(_head(prefix_kv[0][i], b))
-                    vs.append(_head(prefix_kv[1][i], b))
-                kvs.append(ConcatKV(_cat_keys(ks), _cat_keys(vs)))
-            out = self._run_rotated(tokens, chunk.cos, chunk.sin, chunk.mask, kvs, scales)
-            new_k, new_v = self._new_kv(kvs, b, tokens.shape[1], x.device, x.dtype)
-            if not cfg.uses_summaries:
-                kv[chunk.obs_id] = (new_k, new_v)
-                outs.append(out.reshape(b * C, d))
-            else:
-                if chunk.pending_id is not None:
-                    kv[chunk.pending_id] = ([k[:, :, :P] for k in new_k], [v[:, :, :P] for v in new_v])
-                if chunk.query_id is not None:
-                    kv[chunk.query_id] = ([k[:, :, P + C :] for k in new_k], [v[:, :, P + C :] for v in new_v])
-                if return_state:
-                    chunk_kv.append(([k[:, :, P : P + C] for k in new_k], [v[:, :, P : P + C] for v in new_v], chunk.clen))
-                if chunk.summaries:
-                    summaries = out[:, P + C :]
+        window = cfg.tbptt_segments if th.is_grad_enabled() else None  # without a graph, one run is the same
+        n_chunks = len(plan.chunks)
+        graphs: dict[int, _Graph] = {0: _Graph(kv)}  # first chunk with gradient -> its memory
+        replay_rng = self.training and cfg.dropout > 0 and window is not None
+        outs, chunk_kv = [], []
+        for c, chunk in enumerate(plan.chunks):
+            if window is not None and 0 < c and c + window < n_chunks:
+                graphs[c] = graphs[max(graphs)].detached()
+            output_graph = 0 if window is None else max(0, c - window)
+            # Each graph must draw the same dropout masks, or their values would differ.
+            rng = _RngState(x.device) if replay_rng and len(graphs) > 1 else None
+            for g, graph in graphs.items():
+                if rng is not None:
+                    rng.restore()
+                out, new_k, new_v = self._run_chunk(chunk, x, graph, prefix_kv, scales)
+                if g != output_graph:
+                    continue
+                b, C, P = chunk.b, chunk.C, chunk.P
                 outs.append(out[:, P : P + C].reshape(b * C, d))
-            if chunk.detach:
-                kv = {block: ([k.detach() for k in ks], [v.detach() for v in vs]) for block, (ks, vs) in kv.items()}
-                summaries = None if summaries is None else summaries.detach()
+                if return_state and cfg.uses_summaries:
+                    chunk_kv.append(([k[:, :, P : P + C] for k in new_k], [v[:, :, P : P + C] for v in new_v], chunk.clen))
+            latest = graphs[max(graphs)]
+            if window is not None:
+                graphs = {g: graph for g, graph in graphs.items() if g + window > c}
         if plan.select_index is not None:
             y = th.cat(outs)[plan.select_index] if outs else x.new_zeros(0, d)
         else:
             y = th.cat(outs)[plan.gather_index] * plan.length_mask if outs else x.new_zeros(B, T, d)
         if not return_state:
             return y, None
-        memory = plan.memory.with_kv(kv)
+        if n_chunks == 0:
+            latest = graphs[0]
+        memory = plan.memory.with_kv(latest.kv)
         if plan.pending is not None:  # the last summaries are only re-encoded when a state is wanted
-            self._append_summaries(memory, plan.pending.valid, *self._reencode(summaries, plan.pending.n, memory, scales))
+            reencoded = self._reencode(latest.summaries, plan.pending.n, memory, scales)
+            self._append_summaries(memory, plan.pending.valid, *reencoded)
         seg_prefix = None if prefix_kv is None else (*prefix_kv, plan.prefix_valid)
-        new_state = self._state_from_memory(
-            memory, state, seg_prefix, chunk_kv, plan.last_chunk, plan.n, plan.j, plan.trial_step, plan.episode, plan.lengths
-        )
+        new_state = self._state_from_memory(memory, state, seg_prefix, chunk_kv, plan)
         return y, new_state
+
+    def _run_chunk(
+        self, chunk: _Chunk, x: th.Tensor, graph: _Graph, prefix_kv, scales: list[float | None] | None
+    ) -> tuple[th.Tensor, list[th.Tensor], list[th.Tensor]]:
+        """Run one chunk on ``graph``'s memory and add what it writes to it; return its outputs and its new KV."""
+        cfg, l_sum, L = self.config, self.config.l_sum, self.config.n_layers
+        b, C, P = chunk.b, chunk.C, chunk.P
+        xc = _head(x, b).gather(1, chunk.src)
+        if cfg.uses_summaries:
+            parts = [_head(graph.summaries, b)] if P else []
+            tokens = th.cat([*parts, xc, self.summary_queries.expand(b, l_sum, -1)], dim=1)
+        else:
+            tokens = xc
+        kvs = []
+        for i in range(L):
+            ks = [_head(graph.kv[block][0][i], b) for block in chunk.blocks]
+            vs = [_head(graph.kv[block][1][i], b) for block in chunk.blocks]
+            if chunk.prefix:
+                ks.append(_head(prefix_kv[0][i], b))
+                vs.append(_head(prefix_kv[1][i], b))
+            if self.attention_sink is not None:  # the first key of every fct chunk's mask
+                sink = self.attention_sink[i][None, :, None].expand(b, -1, 1, -1).to(x.dtype)
+                ks.insert(0, sink)
+                vs.insert(0, th.zeros_like(sink))
+            kvs.append(ConcatKV(_cat_keys(ks), _cat_keys(vs)))
+        out = self._run_rotated(tokens, chunk.cos, chunk.sin, chunk.mask, kvs, scales)
+        new_k, new_v = self._new_kv(kvs, b, tokens.shape[1], x.device, x.dtype)
+        if not cfg.uses_summaries:
+            graph.kv[chunk.obs_id] = (new_k, new_v)
+            return out, new_k, new_v
+        if chunk.pending_id is not None:
+            graph.kv[chunk.pending_id] = ([k[:, :, :P] for k in new_k], [v[:, :, :P] for v in new_v])
+        if chunk.query_id is not None:
+            graph.kv[chunk.query_id] = ([k[:, :, P + C :] for k in new_k], [v[:, :, P + C :] for v in new_v])
+        if chunk.summaries:
+            graph.summaries = out[:, P + C :]
+        return out, new_k, new_v
 
     def _state_kv(self, plan: _Plan, state: MemoState | None, copy: bool):
         """
@@ -787,20 +954,11 @@ class MemoTransformer(nn.Module):
         ]
 
     def _state_from_memory(
-        self,
-        memory: _TrainingMemory,
-        state: MemoState | None,
-        seg_prefix,
-        chunk_kv,
-        last_chunk: th.Tensor,
-        n: th.Tensor,
-        j: th.Tensor,
-        trial_step: th.Tensor,
-        episode: th.Tensor | None,
-        lengths: th.Tensor,
+        self, memory: _TrainingMemory, state: MemoState | None, seg_prefix, chunk_kv, plan: _Plan
     ) -> MemoState:
         """Pack the carried memory and each row's unfinished segment into an acting state."""
         cfg = self.config
+        n, trial_step, episode, lengths = plan.n, plan.trial_step, plan.episode, plan.lengths
         B, dev = len(n), n.device
         with th.no_grad():
             max_total = int(memory.total.max()) if B > 0 else 0
@@ -823,12 +981,14 @@ class MemoTransformer(nn.Module):
             new.mem_len.copy_(th.clamp(memory.total, max=cap))
             new.n_segments.copy_(n)
             new.trial_step.copy_(trial_step)
+            if plan.end_episode_step is not None:
+                new.episode_step.copy_(plan.end_episode_step)
             if episode is not None:
                 last = th.clamp(lengths - 1, min=0)
                 ep_now = episode.gather(1, last[:, None])[:, 0] if episode.shape[1] > 0 else th.zeros_like(n)
                 new.episode.copy_(th.where(lengths > 0, ep_now, state.episode if state is not None else th.zeros_like(n)))
             if cfg.uses_summaries:
-                self._pack_segments(new, seg_prefix, chunk_kv, last_chunk)
+                self._pack_segments(new, seg_prefix, chunk_kv, plan.last_chunk)
         return new
 
     def _pack_segments(self, new: MemoState, seg_prefix, chunk_kv, last_chunk: th.Tensor) -> None:
