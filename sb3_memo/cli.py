@@ -3,8 +3,8 @@ The ``sb3-memo`` command.
 
 Each command lives in its own module and registers its options with an ``add_arguments(parser)``
 function that sets ``handler`` (a function of the parsed arguments returning the exit status).
-Today: ``sb3-memo bench inference``, ``sb3-memo bench throughput`` and ``sb3-memo compare``; a new
-command is one more ``add_parser`` block below.
+Today: ``sb3-memo bench inference``, ``sb3-memo bench throughput``, ``sb3-memo bench train-memory``,
+``sb3-memo compare`` and ``sb3-memo ablate``; a new command is one more ``add_parser`` block below.
 """
 
 from __future__ import annotations
@@ -14,7 +14,7 @@ import shlex
 import sys
 from collections.abc import Sequence
 
-from sb3_memo.bench import inference, throughput
+from sb3_memo.bench import inference, throughput, train_memory
 from sb3_memo.version import __version__
 
 
@@ -41,7 +41,15 @@ def build_parser() -> argparse.ArgumentParser:
             description="MemoPPO vs stock RecurrentPPO training throughput, with the time split (see the docs' MemoPPO page).",
         )
     )
-    from sb3_memo import compare
+    train_memory.add_arguments(
+        benches.add_parser(
+            "train-memory",
+            help="peak memory of one training row (forward_trials + backward) at long trials, Memo vs FCT",
+            description="Peak training memory of Memo and the full-context transformer, each row measured in a fresh "
+            "process, beside the tokens attended per step (see the docs' Benchmarks API page).",
+        )
+    )
+    from sb3_memo import ablate, compare
 
     compare.add_arguments(
         commands.add_parser(
@@ -50,6 +58,15 @@ def build_parser() -> argparse.ArgumentParser:
             description="Train each algo on one env through rl-zoo3 and its zoo_configs/<algo>.yml entry, over seeds "
             "(up to --jobs processes at a time), evaluating periodically; print a table and write results.json, "
             "results.csv and PNG figures (see the docs' compare guide).",
+        )
+    )
+    ablate.add_arguments(
+        commands.add_parser(
+            "ablate",
+            help="the paper's claims as rows: Memo against FCT, RMT, AC-TBTT and its own ablations, over seeds",
+            description="Train the variants that each claim compares (the env's memo_ppo.yml entry with memory "
+            "overrides) through compare's machinery, evaluate the final models again where a claim is about inference, "
+            "measure training memory, and write results.json, results.csv, claims.md and PNG figures.",
         )
     )
     return parser

@@ -120,10 +120,16 @@ class RunSpec:
     entry: dict[str, Any] = field(default_factory=dict)
     matched_default: bool = False
     resume: str | None = None
+    name: str = ""  # the run's name in reports (default: ``algo``), for several configs of one algo (sb3-memo ablate)
+
+    @property
+    def label(self) -> str:
+        """The run's name in records, tables and figures: ``name``, else ``algo``."""
+        return self.name or self.algo
 
     @property
     def key(self) -> str:
-        return f"{self.algo}/seed{self.seed}"
+        return f"{self.label}/seed{self.seed}"
 
 
 def config_entry(config: Path, env_id: str) -> dict[str, Any] | None:
@@ -619,8 +625,8 @@ def train_and_evaluate(spec: RunSpec) -> dict[str, Any]:
     """
     started = time.perf_counter()
     _report("start", spec.key, os.getpid())
-    record: dict[str, Any] = {"algo": spec.algo, "seed": spec.seed, "status": "failed", "evaluations": []}
-    log_path = Path(spec.out_dir) / "logs" / f"{spec.algo}-seed{spec.seed}.log"
+    record: dict[str, Any] = {"algo": spec.label, "seed": spec.seed, "status": "failed", "evaluations": []}
+    log_path = Path(spec.out_dir) / "logs" / f"{spec.label}-seed{spec.seed}.log"
     log_path.parent.mkdir(parents=True, exist_ok=True)
     mode = "a" if spec.resume else "w"
     with open(log_path, mode, buffering=1) as log, contextlib.redirect_stdout(log), contextlib.redirect_stderr(log):
@@ -779,7 +785,13 @@ def _train_and_evaluate(spec: RunSpec, started: float) -> dict[str, Any]:
 
 
 # ------------------------------------------------------------------ 3. run them all, with a live view
-def run_all(specs: list[RunSpec], jobs: int, on_result: Any, console: Any) -> tuple[list[dict[str, Any]], bool]:
+def run_all(
+    specs: list[RunSpec],
+    jobs: int,
+    on_result: Any,
+    console: Any,
+    work: Callable[[Any], dict[str, Any]] | None = None,
+) -> tuple[list[dict[str, Any]], bool]:
     """
     Run ``specs`` in up to ``jobs`` spawned processes (a fresh process per run) under a rich live view.
 
@@ -790,6 +802,9 @@ def run_all(specs: list[RunSpec], jobs: int, on_result: Any, console: Any) -> tu
     :param jobs: Parallel processes.
     :param on_result: Called with the list of finished records after each run ends (to write results so far).
     :param console: The rich console.
+    :param work: What each process runs on its spec, returning the record (default :func:`train_and_evaluate`); a
+        module-level function, as it is pickled into the process. Other specs than :class:`RunSpec` need its
+        ``key``, ``algo``, ``seed`` and ``timesteps`` (the bar's length).
     :return: The records, in ``specs`` order, and whether the comparison was interrupted.
     """
     from rich.console import Group
@@ -829,7 +844,7 @@ def run_all(specs: list[RunSpec], jobs: int, on_result: Any, console: Any) -> tu
             while waiting or running:
                 while waiting and len(running) < jobs:
                     spec = waiting.pop(0)
-                    process = context.Process(target=_worker_main, args=(spec, messages), name=f"compare {spec.key}")
+                    process = context.Process(target=_worker_main, args=(spec, messages, work), name=f"compare {spec.key}")
                     process.start()
                     running[spec.key] = (spec, process)
                 _drain(messages, status, bars, tasks, records)
@@ -850,21 +865,25 @@ def run_all(specs: list[RunSpec], jobs: int, on_result: Any, console: Any) -> tu
         if in_main_thread:
             signal.signal(signal.SIGTERM, previous_sigterm)
     interrupted_record = {"status": "interrupted", "evaluations": []}
-    ordered = [records.get(spec.key) or {"algo": spec.algo, "seed": spec.seed, **interrupted_record} for spec in specs]
+    ordered = [records.get(spec.key) or {"algo": _label(spec), "seed": spec.seed, **interrupted_record} for spec in specs]
     return ordered, interrupted
 
 
-def _worker_main(spec: RunSpec, messages: Any) -> None:
+def _worker_main(spec: RunSpec, messages: Any, work: Callable[[Any], dict[str, Any]] | None = None) -> None:
     # Ctrl-C goes to the whole process group: the parent handles it (terminating the runs), workers ignore it.
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     global _messages
     _messages = messages
-    record = train_and_evaluate(spec)
+    record = (work or train_and_evaluate)(spec)
     messages.put(("result", spec.key, record))
 
 
+def _label(spec: Any) -> str:
+    return getattr(spec, "label", spec.algo)
+
+
 def _failed(spec: RunSpec, error: str) -> dict[str, Any]:
-    return {"algo": spec.algo, "seed": spec.seed, "status": "failed", "error": error, "evaluations": []}
+    return {"algo": _label(spec), "seed": spec.seed, "status": "failed", "error": error, "evaluations": []}
 
 
 def _drain(messages: Any, status: dict, bars: Any, tasks: dict, records: dict) -> None:
@@ -1202,6 +1221,21 @@ def write_default_configs(out: Path, specs: list[RunSpec]) -> None:
             spec.config = str(path)
 
 
+def attach_checkpoints(specs: list[RunSpec], console: Any) -> None:
+    """
+    Point every run that has a checkpoint (:func:`find_checkpoint`) at it, so that it continues from there.
+
+    :param specs: The runs still to do; their ``resume`` is set.
+    :param console: Where each continued run is announced.
+    """
+    for spec in specs:
+        checkpoint = find_checkpoint(spec)
+        if checkpoint is not None:
+            spec.resume = str(checkpoint)
+            steps = (read_checkpoint(checkpoint) or {}).get("env_steps", 0)
+            console.print(f"resuming: {spec.key} continues from its checkpoint at {steps:,} env-steps ({checkpoint})")
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """
     The options of ``sb3-memo compare``.
@@ -1321,12 +1355,8 @@ def main(args: argparse.Namespace) -> int:
     if kept:
         console.print(f"resuming: {len(kept)} finished run(s) kept from {out / 'results.json'}")
     todo = [spec for spec in specs if (spec.algo, spec.seed) not in {(r["algo"], r["seed"]) for r in kept}]
-    for spec in todo if getattr(args, "resume", False) else []:
-        checkpoint = find_checkpoint(spec)
-        if checkpoint is not None:
-            spec.resume = str(checkpoint)
-            steps = (read_checkpoint(checkpoint) or {}).get("env_steps", 0)
-            console.print(f"resuming: {spec.key} continues from its checkpoint at {steps:,} env-steps ({checkpoint})")
+    if getattr(args, "resume", False):
+        attach_checkpoints(todo, console)
     order = {(spec.algo, spec.seed): k for k, spec in enumerate(specs)}
 
     def merged(new_runs: list[dict[str, Any]]) -> list[dict[str, Any]]:
@@ -1359,6 +1389,7 @@ __all__ = [
     "CompareError",
     "RunSpec",
     "add_arguments",
+    "attach_checkpoints",
     "evaluate",
     "find_checkpoint",
     "main",

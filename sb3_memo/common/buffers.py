@@ -245,7 +245,7 @@ class MemoRolloutBuffer(RolloutBuffer):
 
     def mark_inner_episode_ends(self, ends: np.ndarray) -> None:
         """
-        Mark which envs' next step (the one :meth:`add` stores next) ends an inner episode of their trial.
+        Mark which envs' next step (the one ``add`` stores next) ends an inner episode of their trial.
 
         :param ends: ``(n_envs,)`` booleans.
         """
@@ -302,8 +302,8 @@ class MemoRolloutBuffer(RolloutBuffer):
     # ------------------------------------------------------------------ layout
     def chunks(self) -> list[TrainingChunk]:
         """
-        Every env's loss steps (:attr:`loss_range`, by default the whole rollout) cut at trial starts and at
-        multiples of ``chunk_len``.
+        Every env's loss steps (``loss_range``, set by :meth:`set_loss_range`; by default the whole rollout),
+        cut at trial starts and at multiples of ``chunk_len``.
         """
         out = []
         first, end = self.loss_range
