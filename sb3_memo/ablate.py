@@ -860,7 +860,8 @@ def plot_segment_lengths(path: Path, meta: dict[str, Any], posthoc: list[dict[st
     ax.set_ylabel("eval return of the final model")
     ax.grid(alpha=0.3)
     ax.legend()
-    ax.set_title(f"{meta['env']}: segment length changed at evaluation (mean ± std over seeds)")
+    title = f"{meta['env']}: l_seg changed at evaluation\n(mean ± std over seeds; trained at the entry's l_seg)"
+    ax.set_title(title, fontsize=10)
     return compare_plots._save(fig, path)
 
 
