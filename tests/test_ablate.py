@@ -9,7 +9,7 @@ import pytest
 
 from sb3_memo import ablate, cli
 
-MEMORY = "memory_kwargs=dict(d_model=16, n_layers=1, n_heads=2, d_ff=32, l_seg=8, l_sum=2)"
+MEMORY = "memory_kwargs=dict(d_model=16, n_layers=2, n_heads=2, d_ff=32, l_seg=8, l_sum=2)"
 POLICY = f"dict(net_arch=[16], activation_fn=nn.ReLU, {MEMORY})"
 ENTRY = "    policy: MlpPolicy\n    n_envs: 2\n    n_steps: 32\n    batch_size: 32\n    n_epochs: 1\n    n_timesteps: 2560\n"
 
@@ -43,6 +43,16 @@ def test_variants_override_memory_kwargs_merge_equal_runs_and_skip_invalid_ones(
     assert ablate.memory_config(second[0].entry).tbptt_segments == 2
     if plan.init_from_supported:
         assert second[0].entry["init_from"] == "/models/fct0.zip" and second[1].entry["init_from"] == ""
+
+
+def test_a_variant_the_entry_cannot_take_is_skipped_with_the_reason(tmp_path):
+    folder = tmp_path / "configs"
+    folder.mkdir()
+    one_layer = POLICY.replace("n_layers=2", "n_layers=1")
+    (folder / "memo_ppo.yml").write_text(f'sb3_memo/TMaze50-v0:\n{ENTRY}    policy_kwargs: "{one_layer}"\n')
+    args = parse("--claims", "direct_kv", "--seeds", "1", "--conf-dir", str(folder), "--out", str(tmp_path / "out"))
+    plan = ablate.plan_ablation(args)
+    assert "direct_kv" not in plan.variants and "n_layers >= 2" in plan.skipped["direct_kv"]
 
 
 def test_bad_claim_names_the_valid_ones(capsys):

@@ -107,6 +107,7 @@ def test_dropout_and_depth_dropout_only_in_training():
         (dict(tbptt_segments=0), "tbptt_segments"),
         (dict(variant="memo", fct_positions="paper", max_episode_steps=8), "variant='fct'"),
         (dict(variant="fct", direct_kv=True), "direct_kv"),
+        (dict(direct_kv=True, n_layers=1), "n_layers >= 2"),
         (dict(dropout=1.5), "dropout"),
     ],
 )

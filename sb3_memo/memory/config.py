@@ -52,7 +52,9 @@ class MemoConfig:
     :param direct_kv: Ablation: use the summary queries' per-layer KV directly as memory instead
         of re-encoding the summaries through the stack (memo and rmt). Positions then follow the
         interleaved stream, as in the paper's appendix: observation ``t`` of segment ``n`` sits at
-        ``t + n*l_sum`` and the queries right after their segment's last observation.
+        ``t + n*l_sum`` and the queries right after their segment's last observation. Needs
+        ``n_layers >= 2``: layer ``i``'s memory KV is computed from layer ``i``'s input, which for
+        layer 0 is the learned query embedding, the same for every segment.
     :param stream_window: Streaming KV budget ``T`` for acting. Memo keeps the newest
         ``T - l_seg`` memory tokens plus the current segment; fct keeps the newest ``T`` tokens.
         Positions are not re-indexed. ``None`` keeps everything.
@@ -229,6 +231,13 @@ class MemoConfig:
             raise ValueError(f"tbptt_segments must be >= 1 or None, got {self.tbptt_segments}.")
         if self.direct_kv and not self.uses_summaries:
             raise ValueError("direct_kv is an ablation of the summary re-encoding: use it with variant 'memo' or 'rmt'.")
+        if self.direct_kv and self.n_layers < 2:
+            # A layer's KV comes from its input; the queries' input to layer 0 is the learned query embedding
+            # alone, so one layer would give a memory that holds nothing of its segment.
+            raise ValueError(
+                "direct_kv=True with n_layers=1: the summary queries' layer-0 keys and values are computed before "
+                "the queries attend to anything, so the memory would carry nothing from its segment. Use n_layers >= 2."
+            )
         self._validate_fct_positions()
         if self.stream_window is not None:
             if self.variant == "rmt":

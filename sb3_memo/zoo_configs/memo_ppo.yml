@@ -58,8 +58,10 @@ CartPoleNoVel-v1:
 
 # Not tuned yet; starting point: the zoo's tuned ppo_lstm entry (PPO settings, gSDE). One shared memory trunk
 # (shared_memory=False would give the critic its own core, as enable_critic_lstm does, at twice the parameters).
-# l_seg 32 <= batch_size / 2, so the summary writer gets gradients with train_prefix "state". 100k steps;
-# speed here: 312 env-steps/s, so ~5 min (estimate).
+# l_seg 32 <= batch_size / 2, so the summary writer gets gradients with train_prefix "state". `sb3-memo compare
+# --env PendulumNoVel-v1 --algos memo_ppo ppo_lstm --seeds 3` (100k, 2026-12-16): finals -480, -223, -210 (IQM
+# -304; ppo_lstm -178), 333-419 s per run (303 env-steps/s, with 2-4 other runs on the 2 cores). The critic's own
+# core with lin_1e-3 and "window" did worse (finals -667, -500, -617): docs/guide/learning_log.md.
 PendulumNoVel-v1:
   normalize: True
   n_envs: 4

@@ -44,8 +44,9 @@ CartPoleNoVel-v1:
                        net_arch=dict(pi=[64], vf=[64]))"
 
 # The zoo's tuned entry, unchanged (zoo benchmark: -217.9 +- 140.1 at 100k steps). batch_size is RecurrentPPO's
-# default 128, written out so that memo_ppo.yml can match it. Here: not re-tuned; 100k steps;
-# speed here: 136 env-steps/s, so ~12 min (estimate).
+# default 128, written out so that memo_ppo.yml can match it. Here: not re-tuned. `sb3-memo compare --env
+# PendulumNoVel-v1 --algos memo_ppo ppo_lstm --seeds 3` (100k, 2026-12-16): finals -227, -153, -153 (IQM -178);
+# 614-1424 s per run (111 env-steps/s, with 2-4 other runs on the 2 cores).
 PendulumNoVel-v1:
   normalize: True
   n_envs: 4
