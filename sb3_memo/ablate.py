@@ -1227,11 +1227,12 @@ def main(args: argparse.Namespace) -> int:
         f"x {args.seeds} seed(s), {plan.base.timesteps:,} env-steps each, {jobs} at a time -> {out}"
     )
     started = time.perf_counter()
+    before = compare.earlier_duration(out, meta) if args.resume else 0.0
     state: dict[str, Any] = {"runs": [], "posthoc": [], "train_memory": earlier.get("train_memory")}
 
     def save(**changes: Any) -> None:
         state.update(changes)
-        meta["duration_s"] = time.perf_counter() - started
+        meta["duration_s"] = before + time.perf_counter() - started
         state["metrics"] = claim_metrics(plan, state["runs"], state["posthoc"], state["train_memory"], threshold)
         write_outputs(out, meta, state["runs"], state["posthoc"], state["train_memory"], state["metrics"])
 

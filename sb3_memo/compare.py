@@ -1199,6 +1199,26 @@ def finished_runs(out: Path, meta: dict[str, Any]) -> list[dict[str, Any]]:
     return [r for r in earlier.get("runs", []) if r.get("status") == "done" and (r["algo"], r["seed"]) in wanted]
 
 
+def earlier_duration(out: Path, meta: dict[str, Any]) -> float:
+    """
+    The seconds that earlier invocations of a resumed comparison spent, when their runs are kept.
+
+    ``duration_s`` in ``results.json`` is then the time of every invocation together, not only the last.
+
+    :param out: The output folder of the earlier comparison.
+    :param meta: This comparison's metadata (see ``results.json``).
+    :return: The earlier ``duration_s``, or 0 when nothing of the earlier comparison is kept.
+    """
+    path = out / "results.json"
+    if not path.is_file():
+        return 0.0
+    earlier = json.loads(path.read_text())
+    same = ("env", "timesteps", "params", "n_evals", "eval_episodes", "eval_trial_steps", "stream_windows")
+    if any(earlier.get(key) != meta.get(key) for key in same):
+        return 0.0
+    return float(earlier.get("duration_s") or 0.0)
+
+
 def write_default_configs(out: Path, specs: list[RunSpec]) -> None:
     """
     Write the matched default entries as ``<out>/configs/<algo>.yml`` and point their runs at them.
@@ -1346,9 +1366,10 @@ def main(args: argparse.Namespace) -> int:
         f"each, {jobs} at a time ({specs[0].threads} torch thread(s) each) -> {out}"
     )
     started = time.perf_counter()
+    before = earlier_duration(out, meta) if getattr(args, "resume", False) else 0.0
 
     def save(runs: list[dict[str, Any]]) -> None:
-        meta["duration_s"] = time.perf_counter() - started
+        meta["duration_s"] = before + time.perf_counter() - started
         write_outputs(out, meta, runs, summarize(runs, args.algos, specs[0].timesteps, threshold))
 
     kept = finished_runs(out, meta) if getattr(args, "resume", False) else []

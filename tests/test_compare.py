@@ -168,9 +168,12 @@ def test_resume_keeps_finished_runs_and_runs_the_rest(conf_dir, tmp_path):
     common = ("--env", "sb3_memo/TMaze50-v0", "--algos", "memo_ppo", "--timesteps", "128", "--n-evals", "1")
     common += ("--eval-episodes", "2", "--conf-dir", str(conf_dir), "--out", str(out))
     assert run_compare(*common, "--seeds", "1") == 0
-    first = json.loads((out / "results.json").read_text())["runs"][0]
+    first_results = json.loads((out / "results.json").read_text())
+    first = first_results["runs"][0]
     assert run_compare(*common, "--seeds", "2", "--resume") == 0
-    runs = json.loads((out / "results.json").read_text())["runs"]
+    resumed = json.loads((out / "results.json").read_text())
+    runs = resumed["runs"]
+    assert resumed["duration_s"] > first_results["duration_s"]  # both invocations' time, not the last one's
     assert [(r["algo"], r["seed"], r["status"]) for r in runs] == [("memo_ppo", 0, "done"), ("memo_ppo", 1, "done")]
     assert runs[0] == first  # kept as it was, not run again
     # Another budget is another comparison: nothing is kept.
