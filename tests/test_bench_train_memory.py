@@ -23,21 +23,22 @@ def test_attended_tokens_count_memory_and_the_segment_so_far():
 
 def test_bench_writes_json_and_fct_needs_more_memory_at_the_longest_row(tmp_path, capsys):
     path = tmp_path / "train_memory.json"
-    args = ["bench", "train-memory", "--steps", "128", "2048", "--json", str(path)]
+    args = ["bench", "train-memory", "--steps", "128", "4096", "--json", str(path)]
     for key, value in TINY.items():
         args += [f"--{key.replace('_', '-')}", str(value)]
     assert cli.main(args) == 0
     results = json.loads(path.read_text())
-    assert results["meta"]["steps"] == [128, 2048] and results["meta"]["config"] == TINY
-    assert set(results["baseline"]) == {"128", "2048"}
+    assert results["meta"]["steps"] == [128, 4096] and results["meta"]["config"] == TINY
+    assert set(results["baseline"]) == {"128", "4096"}
     rows = {(r["variant"], r["steps"]): r for r in results["rows"]}
-    assert set(rows) == {(v, n) for v in ("memo", "fct") for n in (128, 2048)}
+    assert set(rows) == {(v, n) for v in ("memo", "fct") for n in (128, 4096)}
     for row in rows.values():
         assert row["status"] == "ok" and row["train_peak_mb"] >= 0 and row["seconds"] > 0
         assert {"peak_rss_mb", "attended_tokens", "attended_vs_memo"} <= set(row)
-    memo, fct = rows[("memo", 2048)], rows[("fct", 2048)]
-    assert fct["train_peak_mb"] >= memo["train_peak_mb"]
-    assert fct["attended_vs_memo"] > 4  # 1024.5 against about 142 tokens per step
+    # Long enough that FCT's growth dominates the noise of RSS (at 2048 steps the two can read within 1 MB).
+    memo, fct = rows[("memo", 4096)], rows[("fct", 4096)]
+    assert fct["train_peak_mb"] > memo["train_peak_mb"]
+    assert fct["attended_vs_memo"] > 4  # 2048.5 against about 270 tokens per step
     assert "peak MB" in capsys.readouterr().out
 
 
