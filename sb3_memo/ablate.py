@@ -1245,14 +1245,7 @@ def main(args: argparse.Namespace) -> int:
     save()
     console.print(claims_table(state["metrics"], args.env))
     records = [*state["runs"], *state["posthoc"]]
-    for record in records:
-        if record["status"] == "failed":
-            console.print(f"[red]{record['algo']} seed {record['seed']} failed[/red]: {record.get('error', '')}")
-    duration = time.perf_counter() - started
-    console.print(f"{'interrupted after' if interrupted else 'done in'} {duration:.0f} s; results in {out} (claims.md)")
-    if interrupted:
-        return 130
-    return 1 if any(r["status"] == "failed" for r in records) else 0
+    return compare.report_end(console, records, interrupted, time.perf_counter() - started, f"results in {out} (claims.md)")
 
 
 __all__ = [

@@ -1176,6 +1176,10 @@ def machine_info(jobs: int, threads: int) -> dict[str, Any]:
 
 
 # ------------------------------------------------------------------ CLI
+# What an earlier comparison must share with this one for --resume to keep its runs (and its time).
+RESUME_KEYS = ("env", "timesteps", "params", "n_evals", "eval_episodes", "eval_trial_steps", "stream_windows")
+
+
 def finished_runs(out: Path, meta: dict[str, Any]) -> list[dict[str, Any]]:
     """
     The finished runs of an earlier comparison in ``out`` that this one would repeat exactly.
@@ -1192,8 +1196,7 @@ def finished_runs(out: Path, meta: dict[str, Any]) -> list[dict[str, Any]]:
     if not path.is_file():
         return []
     earlier = json.loads(path.read_text())
-    same = ("env", "timesteps", "params", "n_evals", "eval_episodes", "eval_trial_steps", "stream_windows")
-    if any(earlier.get(key) != meta.get(key) for key in same):
+    if any(earlier.get(key) != meta.get(key) for key in RESUME_KEYS):
         return []
     wanted = {(algo, seed) for algo in meta["algos"] for seed in range(meta["seeds"])}
     return [r for r in earlier.get("runs", []) if r.get("status") == "done" and (r["algo"], r["seed"]) in wanted]
@@ -1213,8 +1216,7 @@ def earlier_duration(out: Path, meta: dict[str, Any]) -> float:
     if not path.is_file():
         return 0.0
     earlier = json.loads(path.read_text())
-    same = ("env", "timesteps", "params", "n_evals", "eval_episodes", "eval_trial_steps", "stream_windows")
-    if any(earlier.get(key) != meta.get(key) for key in same):
+    if any(earlier.get(key) != meta.get(key) for key in RESUME_KEYS):
         return 0.0
     return float(earlier.get("duration_s") or 0.0)
 
@@ -1392,14 +1394,27 @@ def main(args: argparse.Namespace) -> int:
     table = streaming_table(summary)
     if table is not None:
         console.print(table)
-    for run in runs:
-        if run["status"] == "failed":
-            console.print(f"[red]{run['algo']} seed {run['seed']} failed[/red]: {run.get('error', '')}")
-    duration = time.perf_counter() - started
-    console.print(f"{'interrupted after' if interrupted else 'done in'} {duration:.0f} s; results in {out}")
+    return report_end(console, runs, interrupted, time.perf_counter() - started, f"results in {out}")
+
+
+def report_end(console: Any, records: list[dict[str, Any]], interrupted: bool, duration: float, where: str) -> int:
+    """
+    Print the failed records and the closing line of a command; return its exit status.
+
+    :param console: The rich console.
+    :param records: The run (or evaluation) records, each with ``algo``, ``seed``, ``status``.
+    :param interrupted: Whether the command was interrupted.
+    :param duration: Seconds this invocation took.
+    :param where: Where the results are, for the closing line.
+    :return: 130 if interrupted, 1 if a record failed, else 0.
+    """
+    for record in records:
+        if record["status"] == "failed":
+            console.print(f"[red]{record['algo']} seed {record['seed']} failed[/red]: {record.get('error', '')}")
+    console.print(f"{'interrupted after' if interrupted else 'done in'} {duration:.0f} s; {where}")
     if interrupted:
         return 130
-    return 1 if any(run["status"] == "failed" for run in runs) else 0
+    return 1 if any(r["status"] == "failed" for r in records) else 0
 
 
 __all__ = [
