@@ -9,8 +9,9 @@ Top to bottom:
    (on an entry with ``seg_jitter=0.2``, ``jitter`` *is* ``memo``), and variants that the memory config rejects
    (``l_sum=8`` with ``l_seg=8``) are skipped with their reason.
 2. **Train** every (variant, seed) with :mod:`sb3_memo.compare`'s machinery: the same zoo pipeline, periodic
-   evaluations, checkpoints, ``--resume`` and live view. The ``ac_tbtt`` variant starts from the trained ``fct``
-   model of its seed (MemoPPO's ``init_from``), so it trains after the ``fct`` runs.
+   evaluations, checkpoints, ``--resume`` and live view. The ``ac_tbtt`` variant is the paper's split of one
+   budget: an FCT trained for the first half (``fct_pretrain``), then AC-TBTT from that model for the second half
+   (MemoPPO's ``init_from``), so it trains after the ``fct_pretrain`` runs and its curve starts at half the budget.
 3. **Evaluate the final models again** where a claim is about inference (:func:`evaluate_final`, one process per
    model): ``streaming`` at longer trials (trial envs) with a streaming KV window, ``seg_jitter`` at other segment
    lengths (the config's ``l_seg`` changed at evaluation only, :func:`segment_length`).
@@ -66,11 +67,16 @@ class Variant:
     :param memory: ``memory_kwargs`` overrides (fields of :class:`~sb3_memo.memory.MemoConfig`).
     :param about: What it is, for the table.
     :param init_from: The variant whose trained model (same seed) initialises this one (MemoPPO's ``init_from``).
+    :param budget: The share of the ablation's env-steps this variant trains for.
+    :param starts_at: The share of the budget already spent when it starts (its source's training): its
+        evaluations are reported at that many env-steps more, so curves and steps to threshold count every step.
     """
 
     memory: dict[str, Any]
     about: str
     init_from: str | None = None
+    budget: float = 1.0
+    starts_at: float = 0.0
 
 
 #: Every variant a claim can compare.
@@ -78,7 +84,15 @@ VARIANTS: dict[str, Variant] = {
     "memo": Variant({}, "the env's memo_ppo entry"),
     "fct": Variant({"variant": "fct"}, "full-context transformer"),
     "rmt": Variant({"variant": "rmt"}, "RMT: the latest summary only"),
-    "ac_tbtt": Variant({"tbptt_segments": 2}, "AC-TBTT: gradients through 2 segments, from the trained FCT", "fct"),
+    # The paper's AC baseline: half the budget as a full-context model, the other half with truncated gradients.
+    "fct_pretrain": Variant({"variant": "fct"}, "full-context transformer, the first half of the budget", budget=0.5),
+    "ac_tbtt": Variant(
+        {"tbptt_segments": 2},
+        "AC-TBTT: gradients through 2 segments, from fct_pretrain, the second half of the budget",
+        "fct_pretrain",
+        budget=0.5,
+        starts_at=0.5,
+    ),
     "direct_kv": Variant({"direct_kv": True}, "summary KV used directly, not re-encoded"),
     "jitter": Variant({"seg_jitter": 0.2}, "segment lengths drawn in [0.8, 1.2] l_seg"),
     "no_jitter": Variant({"seg_jitter": 0.0}, "fixed segment length"),
@@ -110,7 +124,7 @@ CLAIMS: dict[str, Claim] = {
         "Memo holds past the training context under streaming; streaming FCT degrades", ("memo", "fct"), "stream"
     ),
     "seg_jitter": Claim("segment-length randomisation helps generalise across l_seg", ("jitter", "no_jitter"), "l_seg"),
-    "tbptt": Claim("full gradients beat AC-TBTT", ("memo", "ac_tbtt")),
+    "tbptt": Claim("full gradients beat AC-TBTT", ("memo", "fct_pretrain", "ac_tbtt")),
     "direct_kv": Claim("re-encoding summaries beats direct KV", ("memo", "direct_kv")),
     "l_sum": Claim("the number of summary tokens l_sum matters", ("l_sum1", "l_sum2", "l_sum4", "l_sum8")),
     "train_memory": Claim("Memo trains with less memory than FCT", (), "train_memory"),
@@ -182,6 +196,14 @@ def memory_config(entry: dict[str, Any]) -> Any:
         inner = _kwargs_node(items["memory_kwargs"]) if "memory_kwargs" in items else {}
         fields = {k: ast.literal_eval(v) for k, v in (inner or {}).items()}
     return make_memory_config(fields)
+
+
+def _same_run(name: str, entry: dict[str, Any], other: str, other_entry: dict[str, Any]) -> bool:
+    # One run can stand for two variants when they train the same entry, from scratch, for the same budget.
+    a, b = VARIANTS[name], VARIANTS[other]
+    if a.init_from is not None or b.init_from is not None or a.budget != b.budget:
+        return False
+    return _run_identity(entry) == _run_identity(other_entry)
 
 
 def _run_identity(entry: dict[str, Any]) -> str:
@@ -264,7 +286,7 @@ def plan_ablation(args: argparse.Namespace) -> AblationPlan:
     if unknown:
         raise AblateError(f"unknown claim(s) {', '.join(map(repr, unknown))}: use some of {', '.join(CLAIMS)}")
     claims = list(dict.fromkeys(args.claims))
-    if args.stream_window is not None and args.stream_window < 1:
+    if args.stream_window is not None and any(w < 1 for w in args.stream_window):
         raise AblateError(f"--stream-window must be >= 1, got {args.stream_window}")
     if any(m < 1 for m in args.trial_multiples) or any(n < 1 for n in args.memory_steps or []):
         raise AblateError(
@@ -275,8 +297,10 @@ def plan_ablation(args: argparse.Namespace) -> AblationPlan:
     except compare.CompareError as error:
         raise AblateError(str(error)) from error
     wanted = list(dict.fromkeys(v for name in claims for v in CLAIMS[name].variants))
-    if "ac_tbtt" in wanted and "fct" not in wanted:
-        wanted.insert(wanted.index("ac_tbtt"), "fct")  # ac_tbtt starts from the trained fct model
+    for name in list(wanted):  # a variant's source trains first
+        source = VARIANTS[name].init_from
+        if source is not None and source not in wanted:
+            wanted.insert(wanted.index(name), source)
     entries: dict[str, dict[str, Any]] = {}
     aliases: dict[str, str] = {}
     skipped: dict[str, str] = {}
@@ -287,18 +311,21 @@ def plan_ablation(args: argparse.Namespace) -> AblationPlan:
         except ValueError as error:
             skipped[name] = str(error)
             continue
-        same = next((other for other, e in entries.items() if _run_identity(e) == _run_identity(entry)), None)
-        if same is not None and VARIANTS[name].init_from is None and VARIANTS[same].init_from is None:
+        same = next((other for other, e in entries.items() if _same_run(name, e, other, entry)), None)
+        if same is not None:
             aliases[name] = same
         else:
             entries[name], aliases[name] = entry, name
-    if "ac_tbtt" in entries and "fct" not in entries:
-        skipped["ac_tbtt"] = f"it starts from the trained fct model, and fct is skipped: {skipped.get('fct')}"
-        del entries["ac_tbtt"], aliases["ac_tbtt"]
+    for name in list(entries):
+        source = VARIANTS[name].init_from
+        if source is not None and source not in entries:
+            skipped[name] = f"it starts from the trained {source} model, and {source} is skipped: {skipped.get(source)}"
+            del entries[name], aliases[name]
     plan = AblationPlan(claims, list(entries), aliases, skipped, base, entries, args.seeds)
     plan.init_from_supported = _supports_init_from()
-    if "ac_tbtt" in entries and not plan.init_from_supported:
-        plan.notes.append("MemoPPO has no init_from argument: ac_tbtt trains from scratch, not from the trained fct")
+    for name in entries:
+        if VARIANTS[name].init_from is not None and not plan.init_from_supported:
+            plan.notes.append(f"MemoPPO has no init_from argument: {name} trains from scratch")
     return plan
 
 
@@ -324,10 +351,14 @@ def run_specs(plan: AblationPlan, out: Path, init_paths: dict[tuple[str, int], s
                 path = (init_paths or {}).get((source, seed))
                 entry["init_from"] = path or ""  # "" when the source run failed: reported, not trained
             config = out / "configs" / name / f"{ZOO_ALGO}.yml"
+            share = VARIANTS[name].budget
             specs.append(
                 compare.RunSpec(
                     **{
                         **vars(plan.base),
+                        # the same evaluation interval as the full-budget variants
+                        "timesteps": max(round(share * plan.base.timesteps), 1),
+                        "n_evals": max(round(share * plan.base.n_evals), 1),
                         "seed": seed,
                         "config": str(config),
                         "entry": entry,
@@ -509,27 +540,30 @@ def posthoc_settings(
     kind: str,
     config: Any,
     trial_steps: int | None,
-    window: int | None,
+    window: int | Sequence[int] | None,
     multiples: Sequence[int] = TRIAL_MULTIPLES,
 ) -> list[dict[str, Any]]:
     """
     The extra evaluations of a claim.
 
     ``stream``: at each multiple of the training trial length (``multiples``; the training length only
-    when the env has no ``trial_steps``), with full memory and with the streaming budget ``window``. ``l_seg``: at
+    when the env has no ``trial_steps``), with full memory and with each streaming budget of ``window``. ``l_seg``: at
     each factor of the trained segment length (:data:`L_SEG_FACTORS`) that the config accepts.
 
     :param kind: ``"stream"`` or ``"l_seg"``.
     :param config: The ``memo`` variant's memory config.
     :param trial_steps: The training trial length (``None``: not a trial env).
-    :param window: The streaming budget ``T`` (``None``: ``4 l_seg``).
+    :param window: The streaming budget ``T``, or several (``None``: ``4 l_seg``).
     :param multiples: The ``stream`` eval trial lengths, in training trial lengths.
     :return: The settings.
     """
     if kind == "stream":
-        window = window if window is not None else STREAM_WINDOW_SEGMENTS * config.l_seg
+        if window is None:
+            windows = [STREAM_WINDOW_SEGMENTS * config.l_seg]
+        else:
+            windows = [window] if isinstance(window, int) else list(window)
         lengths = [None] if trial_steps is None else [m * trial_steps for m in multiples]
-        return [{"trial_steps": n, "window": w, "l_seg": None} for n in lengths for w in (None, window)]
+        return [{"trial_steps": n, "window": w, "l_seg": None} for n in lengths for w in (None, *windows)]
     lengths = sorted({max(round(f * config.l_seg), 1) for f in L_SEG_FACTORS})
     return [{"trial_steps": None, "l_seg": n} for n in lengths if n > config.l_sum]
 
@@ -570,6 +604,26 @@ def _done_runs(runs: list[dict[str, Any]], variant: str) -> list[dict[str, Any]]
     return [r for r in runs if r["algo"] == variant and r["status"] == "done" and r["evaluations"]]
 
 
+def on_budget_axis(runs: list[dict[str, Any]], timesteps: int) -> list[dict[str, Any]]:
+    """
+    The runs with each evaluation at the env-steps of the whole budget: a variant that starts from another's
+    model (``starts_at``) is shifted by the steps its source trained, so ``ac_tbtt`` lies on the second half.
+
+    :param runs: Training records (as ``results.json`` stores them: each run's own env-steps).
+    :param timesteps: The ablation's env-steps per full-budget run.
+    :return: Copies where shifted, the same records elsewhere.
+    """
+    shifted = []
+    for run in runs:
+        variant = VARIANTS.get(run["algo"])
+        offset = round(variant.starts_at * timesteps) if variant is not None else 0
+        if offset and run.get("evaluations"):
+            evaluations = [{**e, "env_steps": e["env_steps"] + offset} for e in run["evaluations"]]
+            run = {**run, "evaluations": evaluations, "starts_at_env_steps": offset}
+        shifted.append(run)
+    return shifted
+
+
 def claim_metrics(
     plan: AblationPlan,
     runs: list[dict[str, Any]],
@@ -590,6 +644,7 @@ def claim_metrics(
         stands for it).
     """
     rows: list[dict[str, Any]] = []
+    runs = on_budget_axis(runs, plan.base.timesteps)
     for claim in plan.claims:
         if CLAIMS[claim].posthoc == "train_memory":
             rows += _memory_metrics(claim, train_memory)
@@ -613,7 +668,10 @@ def _variant_metrics(
     # The metric rows of one variant of a claim: final return, steps to threshold, and the claim's own.
     trained = plan.aliases[name]
     done = _done_runs(runs, trained)
-    extra = {"trained_as": trained} if trained != name else {}
+    extra: dict[str, Any] = {"trained_as": trained} if trained != name else {}
+    if VARIANTS[trained].budget != 1.0 or VARIANTS[trained].starts_at:
+        start, end = VARIANTS[trained].starts_at, VARIANTS[trained].starts_at + VARIANTS[trained].budget
+        extra["note"] = f"trains from {start:.0%} to {end:.0%} of the budget"
     rows = [_metric(claim, name, "final return", {r["seed"]: r["evaluations"][-1]["return_mean"] for r in done}, **extra)]
     if threshold is not None:
         hits = {
@@ -736,7 +794,9 @@ def write_outputs(
     """
     out.mkdir(parents=True, exist_ok=True)
     payload = {**meta, "claims": metrics, "runs": runs, "posthoc": posthoc, "train_memory": train_memory}
-    payload["summary"] = compare.summarize(runs, meta["variants"], meta["timesteps"], meta["threshold"])
+    payload["summary"] = compare.summarize(
+        on_budget_axis(runs, meta["timesteps"]), meta["variants"], meta["timesteps"], meta["threshold"]
+    )
     (out / "results.json").write_text(json.dumps(payload, indent=1, default=str) + "\n")
     with open(out / "results.csv", "w", newline="") as f:
         writer = csv.DictWriter(f, fieldnames=CSV_COLUMNS)
@@ -760,6 +820,7 @@ def write_outputs(
 def _claim_runs(meta: dict[str, Any], claim: str, runs: list[dict[str, Any]]) -> list[dict[str, Any]]:
     # The runs of a claim's variants under the claim's names (a merged variant's runs appear under each name).
     aliases = meta["aliases"]
+    runs = on_budget_axis(runs, meta["timesteps"])
     return [
         {**r, "algo": name} for name in CLAIMS[claim].variants if name in aliases for r in runs if r["algo"] == aliases[name]
     ]
@@ -942,7 +1003,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--eval-episodes", type=int, default=20, help="episodes (trials) per evaluation (default 20)")
     parser.add_argument("--threshold", type=float, default=None, help="eval return counted as solved (default: per env)")
     parser.add_argument(
-        "--stream-window", type=int, default=None, help="streaming row: KV budget T (default 4 l_seg of the entry)"
+        "--stream-window",
+        type=int,
+        nargs="+",
+        default=None,
+        help="streaming row: KV budget(s) T, each evaluated (default 4 l_seg of the entry)",
     )
     parser.add_argument(
         "--trial-multiples",
@@ -1107,7 +1172,7 @@ def _run_training(
     console: Any,
     save: Any,
 ) -> bool:
-    # The variants that start from scratch, then those that start from one of them (ac_tbtt from fct).
+    # The variants that start from scratch, then those that start from one of them (ac_tbtt from fct_pretrain).
     first = run_specs(plan, out)
     kept = _kept_runs(out, earlier, meta, first)
     runs, interrupted = _train(first, kept, args.jobs, args.resume, console, lambda rs: save(runs=rs))

@@ -61,6 +61,7 @@ DEFAULT_THRESHOLDS: dict[str, float] = {
     "CartPoleNoVel-v1": 475.0,  # CartPole-v1's reward threshold
     "PendulumNoVel-v1": -400.0,  # the zoo's ppo_lstm reaches -218 +- 140 at 100k steps
     **{f"sb3_memo/TMaze{length}-v0": 0.9 for length in (50, 200, 1000)},  # 0.5 is chance, 1.0 perfect recall
+    "sb3_memo/TMaze50Trial-v0": 3.6,  # 4 episodes of T-Maze 50: 90 % of them right
 }
 
 

@@ -35,14 +35,28 @@ def test_variants_override_memory_kwargs_merge_equal_runs_and_skip_invalid_ones(
     fct = plan.entries["fct"]["policy_kwargs"]
     assert "variant='fct'" in fct and "activation_fn=nn.ReLU" in fct and "l_seg=8" in fct
     assert ablate.memory_config(plan.entries["direct_kv"]).direct_kv
-    # ac_tbtt trains after fct, from the fct model of its own seed.
+    # The paper's AC split: an FCT for the first half of the budget, then ac_tbtt from its model for the second.
     first = ablate.run_specs(plan, tmp_path / "out")
     assert "ac_tbtt" not in {s.label for s in first} and {s.seed for s in first} == {0, 1}
-    second = ablate.run_specs(plan, tmp_path / "out", {("fct", 0): "/models/fct0.zip"})
+    budgets = {s.label: (s.timesteps, s.n_evals) for s in first}
+    assert budgets["fct_pretrain"] == (32, 4) and budgets["fct"] == (64, 8)
+    assert plan.aliases["fct_pretrain"] == "fct_pretrain"  # not merged with fct: another budget
+    second = ablate.run_specs(plan, tmp_path / "out", {("fct_pretrain", 0): "/models/fct0.zip"})
     assert [(s.key, s.algo) for s in second] == [("ac_tbtt/seed0", "memo_ppo"), ("ac_tbtt/seed1", "memo_ppo")]
+    assert (second[0].timesteps, second[0].n_evals) == (32, 4)
     assert ablate.memory_config(second[0].entry).tbptt_segments == 2
     if plan.init_from_supported:
         assert second[0].entry["init_from"] == "/models/fct0.zip" and second[1].entry["init_from"] == ""
+
+
+def test_ac_tbtt_is_reported_on_the_second_half_of_the_budget():
+    runs = [
+        {"algo": "ac_tbtt", "seed": 0, "status": "done", "evaluations": [{"env_steps": 16, "return_mean": 1.0}]},
+        {"algo": "memo", "seed": 0, "status": "done", "evaluations": [{"env_steps": 16, "return_mean": 0.5}]},
+    ]
+    shifted = ablate.on_budget_axis(runs, 64)
+    assert shifted[0]["evaluations"][0]["env_steps"] == 48 and shifted[0]["starts_at_env_steps"] == 32
+    assert shifted[1] is runs[1] and runs[0]["evaluations"][0]["env_steps"] == 16  # stored records unchanged
 
 
 def test_a_variant_the_entry_cannot_take_is_skipped_with_the_reason(tmp_path):
@@ -104,3 +118,15 @@ def test_segment_length_changes_only_the_acting_layout(conf_dir):
     assert state.pi.seg_capacity == 8 + 2
     with pytest.raises(ValueError, match="l_sum"), ablate.segment_length(model, 2):
         pass
+
+
+def test_the_streaming_row_evaluates_every_trial_length_with_each_budget():
+    from sb3_memo.memory import MemoConfig
+
+    config = MemoConfig(l_seg=16, l_sum=2)
+    default = ablate.posthoc_settings("stream", config, 200, None, (1, 2))
+    assert [(s["trial_steps"], s["window"]) for s in default] == [(200, None), (200, 64), (400, None), (400, 64)]
+    several = ablate.posthoc_settings("stream", config, 200, [32, 64], (4,))
+    assert [(s["trial_steps"], s["window"]) for s in several] == [(800, None), (800, 32), (800, 64)]
+    # Not a trial env: the training length only.
+    assert [s["trial_steps"] for s in ablate.posthoc_settings("stream", config, None, [32], (1, 8))] == [None, None]

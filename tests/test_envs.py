@@ -91,6 +91,31 @@ def test_registered_ids_make_the_envs():
         importlib.reload(sb3_memo.envs)
 
 
+def test_tmaze_trial_holds_episodes_with_their_own_clues():
+    def oracle_trial(env, seed):
+        # Remember the newest clue (shown only at each episode's first step) and answer it at every step.
+        obs, _ = env.reset(seed=seed)
+        clue, clues, total, steps = obs[1], [obs[1]], 0.0, 0
+        while True:
+            obs, reward, terminated, truncated, _ = env.step(0 if clue > 0 else 1)
+            total, steps = total + reward, steps + 1
+            if terminated or truncated:
+                return total, steps, clues
+            if obs[1] != 0.0:  # a new episode's clue
+                clue = obs[1]
+                clues.append(clue)
+
+    env = gym.make("sb3_memo/TMaze50Trial-v0")
+    assert env.unwrapped.corridor_length == 50
+    total, steps, clues = oracle_trial(env, 0)
+    assert (total, steps, len(clues)) == (4.0, 204, 4)
+    # Clues are drawn per episode: over a few trials both occur within one trial.
+    assert any(len(set(oracle_trial(env, seed)[2])) == 2 for seed in range(6))
+    longer = gym.make("sb3_memo/TMaze50Trial-v0", trial_steps=8 * 51)
+    total, steps, clues = oracle_trial(longer, 1)
+    assert (total, steps, len(clues)) == (8.0, 408, 8)
+
+
 # ----- Dark-Key-To-Door ------------------------------------------------------------------------------------------
 
 MOVE_TO_ACTION = {move: action for action, move in enumerate(DarkKeyToDoor.MOVES)}

@@ -32,9 +32,8 @@ from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.vec_env import VecNormalize
 from torch import nn
 
+from sb3_memo.common.buffers import PREFIX_MODES
 from sb3_memo.memo_ppo import MemoPPO
-
-PREFIX_MODES = ("window", "grad", "no_grad", "state")
 
 
 def parse_recipe(spec: str) -> dict[str, Any]:

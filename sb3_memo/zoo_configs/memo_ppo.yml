@@ -104,6 +104,12 @@ sb3_memo/TMaze50-v0: &tmaze
   policy_kwargs: "dict(ortho_init=False, activation_fn=nn.ReLU, net_arch=dict(pi=[64], vf=[64]),
                        memory_kwargs=dict(variant='memo', d_model=64, n_layers=1, n_heads=4, d_ff=128, l_seg=16, l_sum=2, seg_jitter=0.2))"
 
+# The T-Maze of corridor 50 in 204-step trials (4 episodes, a new clue each): TMaze50's entry, budget 1e5 steps.
+# The streaming row of `sb3-memo ablate` trains here and evaluates at 2-8x the trial length.
+sb3_memo/TMaze50Trial-v0:
+  <<: *tmaze
+  n_timesteps: !!float 1e5
+
 # Corridor 200. As TMaze50 with n_steps = batch_size = 512, l_seg 32, l_sum 4 (6 summaries, 24 memory tokens
 # before the junction), lr 1e-3, the default recipe, and the critic's own memory core (shared_memory=False, as
 # RecurrentPPO's enable_critic_lstm=True). `sb3-memo compare --env sb3_memo/TMaze200-v0 --algos memo_ppo --seeds 3`

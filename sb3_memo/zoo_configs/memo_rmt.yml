@@ -66,6 +66,11 @@ sb3_memo/TMaze50-v0: &tmaze
   policy_kwargs: "dict(ortho_init=False, activation_fn=nn.ReLU, net_arch=dict(pi=[64], vf=[64]),
                        memory_kwargs=dict(variant='rmt', d_model=64, n_layers=1, n_heads=4, d_ff=128, l_seg=16, l_sum=2, seg_jitter=0.2))"
 
+# The T-Maze of corridor 50 in 204-step trials (4 episodes, a new clue each): TMaze50's entry, budget 1e5 steps.
+sb3_memo/TMaze50Trial-v0:
+  <<: *tmaze
+  n_timesteps: !!float 1e5
+
 # As memo_ppo.yml's sb3_memo/TMaze200-v0 entry, with variant 'rmt'. Not tuned yet.
 sb3_memo/TMaze200-v0:
   <<: *tmaze

@@ -83,6 +83,11 @@ sb3_memo/TMaze50-v0: &tmaze
   policy_kwargs: "dict(ortho_init=False, activation_fn=nn.ReLU, lstm_hidden_size=64, enable_critic_lstm=True,
                        net_arch=dict(pi=[64], vf=[64]))"
 
+# The T-Maze of corridor 50 in 204-step trials (4 episodes, a new clue each): TMaze50's entry, budget 1e5 steps.
+sb3_memo/TMaze50Trial-v0:
+  <<: *tmaze
+  n_timesteps: !!float 1e5
+
 # Corridor 200 (201-step episodes). Not tuned yet; as TMaze50 with n_steps = batch_size = 512 >= 2 x 201.
 # Budget 5e5 steps. `sb3-memo compare` (3 seeds, 2026-12-14): eval 0.45 +- 0 at the end (chance), 1610-1870 s per
 # run (270-314 env-steps/s, 2 runs sharing the 2 cores).
