@@ -409,12 +409,12 @@ def test_sigterm_stops_the_runs_and_records_them_as_interrupted(conf_dir, tmp_pa
 
 def test_icl_curves_keep_the_episode_indices_most_trials_reached():
     """Episode 11 reached by 1 trial of 20 is noise, not an in-context gain: the plotted curve stops before it."""
-    from sb3_memo.compare_plots import _common_episodes
+    from sb3_memo.compare.plots import common_episodes
 
     curve = {"n_trials": [20, 20, 12, 10, 9, 1], "return": [0.4, 0.5, 0.6, 0.7, 0.9, 2.0], "success": [0, 0, 0, 0, 0, 1]}
-    cut = _common_episodes(curve)
+    cut = common_episodes(curve)
     assert cut["n_trials"] == [20, 20, 12, 10] and cut["return"] == [0.4, 0.5, 0.6, 0.7] and len(cut["success"]) == 4
-    assert _common_episodes({"return": [1.0]}) == {"return": [1.0]}
+    assert common_episodes({"return": [1.0]}) == {"return": [1.0]}
 
 
 def test_run_all_works_off_the_main_thread():

@@ -23,7 +23,8 @@ from stable_baselines3.common.logger import configure
 from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv, VecNormalize
 
 from sb3_memo import MemoPolicy, MemoPPO
-from sb3_memo.common.type_aliases import MemoStates
+from sb3_memo.common.buffers import MemoRolloutBuffer
+from sb3_memo.common.type_aliases import ActorCriticStates
 
 TINY = dict(d_model=16, n_layers=1, n_heads=2, d_ff=32, l_seg=8, l_sum=2)
 
@@ -244,7 +245,7 @@ def test_predict_shapes_and_state():
     model = MemoPPO("MlpPolicy", env, n_steps=16, batch_size=16, seed=0, policy_kwargs=tiny_kwargs())
     obs = env.reset()
     actions, state = model.predict(obs)
-    assert actions.shape == (3,) and isinstance(state, MemoStates) and state.pi.batch_size == 3
+    assert actions.shape == (3,) and isinstance(state, ActorCriticStates) and state.pi.batch_size == 3
     single, single_state = model.predict(obs[0])  # a single observation is a batch of one
     assert np.shape(single) == () and single_state.pi.batch_size == 1
     with pytest.raises(ValueError, match="state holds 3 envs"):
@@ -256,6 +257,26 @@ def test_predict_shapes_and_state():
     a2, _ = model.predict(obs, state=s1, episode_start=np.ones(3, dtype=bool), deterministic=True)
     np.testing.assert_array_equal(a1, a2)
     assert (s1.pi.trial_step == 1).all()
+
+
+def test_the_old_state_name_still_imports_with_a_warning():
+    with pytest.warns(DeprecationWarning, match="ActorCriticStates"):
+        from sb3_memo.common.type_aliases import MemoStates
+    assert MemoStates is ActorCriticStates
+
+
+def test_state_rows_keep_the_acting_state_given_to_add():
+    """With ``prefix="state"``, ``add`` keeps its ``memo_states`` where a row may start (every ``row_len`` steps)."""
+    space, actions = spaces.Box(-1, 1, (1,), np.float32), spaces.Discrete(2)
+    with pytest.raises(ValueError, match="initial_state"):
+        MemoRolloutBuffer(4, space, actions, "cpu", prefix="state")
+    buffer = MemoRolloutBuffer(4, space, actions, "cpu", row_len=2, prefix="state", initial_state=lambda n: None)
+    step = (np.zeros((1, 1)), np.zeros((1, 1)), np.zeros(1), np.zeros(1), th.zeros(1), th.zeros(1))
+    with pytest.raises(ValueError, match="memo_states"):
+        buffer.add(*step)
+    for t in range(4):
+        buffer.add(*step, memo_states=f"state before step {t}" if buffer.needs_memo_states() else None)
+    assert buffer.row_start_states == {0: "state before step 0", 2: "state before step 2"}
 
 
 def test_predict_is_deterministic_in_eval_mode_with_dropout():

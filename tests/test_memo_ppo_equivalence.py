@@ -146,7 +146,7 @@ def test_rows_split_inside_a_rollout(prefix):
         model = make_model("memo", prefix, batch_size=5)
     check_rollouts(model, 2)
     if prefix == "state":
-        assert sorted(model.rollout_buffer.chunk_states) == [0, 5, 10]
+        assert sorted(model.rollout_buffer.row_start_states) == [0, 5, 10]
 
 
 @pytest.mark.parametrize("prefix", ALL_PREFIXES)

@@ -283,6 +283,8 @@ def test_the_last_part_of_a_rollout_is_acted_with_the_last_partial_update(prefix
     model.learn(model.n_steps * model.n_envs)  # one full rollout and update: the next one continues its trials
     collect(model, setup=False)  # its partial updates ran; the full update did not
     assert (model.rollout_buffer.episode_starts[0] == 0).any()
+    if prefix == "state":  # rows start at the rollout start and where each partial update's loss range begins
+        assert sorted(model.rollout_buffer.row_start_states) == [0, 4, 8]
     model.rollout_buffer.set_loss_range(8, 12)
     assert recompute_matches_acting(model) == 4 * model.n_envs
 

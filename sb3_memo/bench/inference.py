@@ -577,14 +577,27 @@ def print_report(results: dict[str, Any], console: Console) -> None:
 
 
 # ---------------------------------------------------------------------------------------------- entry points
-def _machine() -> str:
+def machine_facts() -> dict[str, Any]:
+    """
+    This machine, as the benchmarks, ``sb3-memo compare`` and ``sb3-memo ablate`` record it.
+
+    :return: ``platform``, ``processor`` (the CPU model: ``/proc/cpuinfo``'s where there is one, which names it
+        where ``platform.processor()`` is often empty), ``cpu_count``, ``python`` and ``description``, all of it in
+        words (``2-core x86_64 CPU (<model>), Linux``).
+    """
     model = platform.processor() or platform.machine()
     try:
         with open("/proc/cpuinfo") as f:
             model = next((line.split(":", 1)[1].strip() for line in f if line.startswith("model name")), model)
     except OSError:
         pass
-    return f"{os.cpu_count()}-core {platform.machine()} CPU ({model}), {platform.system()}"
+    return {
+        "platform": platform.platform(),
+        "processor": model,
+        "cpu_count": os.cpu_count(),
+        "python": platform.python_version(),
+        "description": f"{os.cpu_count()}-core {platform.machine()} CPU ({model}), {platform.system()}",
+    }
 
 
 def _load() -> float | None:
@@ -619,7 +632,7 @@ def run_inference_bench(settings: InferenceSettings, console: Console | None = N
     meta = {
         "command": settings.command,
         "date": dt.datetime.now(dt.timezone.utc).isoformat(timespec="seconds"),
-        "machine": _machine(),
+        "machine": machine_facts()["description"],
         "torch": th.__version__,
         "threads": threads,
         "config": dataclasses.asdict(settings.config),

@@ -3,14 +3,15 @@ The trial history and MemoPPO's rollout buffer.
 
 The trial history is the truth: per env, the observations of the current trial from its first
 step, kept across rollouts. Training rows, the refresh after an update and any rebuilt acting
-state are all computed from it. The rollout buffer is SB3's (same storage and GAE); only
-``get`` differs: it yields rows of per-env trial pieces, with loss steps counted in transitions.
+state are all computed from it. The rollout buffer is SB3's (same storage and GAE); ``get``
+yields rows of per-env trial pieces, with loss steps counted in transitions, and ``add`` also keeps
+the acting state where a row may start from it (``prefix="state"``), as RecurrentPPO's buffer does.
 """
 
 from __future__ import annotations
 
 import itertools
-from collections.abc import Generator
+from collections.abc import Callable, Generator
 from dataclasses import dataclass
 
 import numpy as np
@@ -18,7 +19,7 @@ import torch as th
 from gymnasium import spaces
 from stable_baselines3.common.buffers import DictRolloutBuffer, RolloutBuffer
 
-from sb3_memo.common.type_aliases import MemoRolloutBufferSamples, MemoRows, MemoStates
+from sb3_memo.common.type_aliases import ActorCriticStates, MemoRolloutBufferSamples, MemoRows, TensorObs
 
 ObsArray = np.ndarray | dict[str, np.ndarray]
 
@@ -41,7 +42,8 @@ class TrialHistory:
         if max_steps is not None and max_steps <= 0:
             raise ValueError(f"max_history must be a positive number of steps or None, got {max_steps}.")
         self.n_envs, self.max_steps = n_envs, max_steps
-        self._chunks: list[list[np.ndarray]] = [[] for _ in range(n_envs)]
+        # Per env, the trial's observations as the pieces added since the last read (joined on read).
+        self._pieces: list[list[np.ndarray]] = [[] for _ in range(n_envs)]
         self.lengths = np.zeros(n_envs, dtype=np.int64)
         #: Steps dropped so far by ``max_steps``, over all envs.
         self.truncated_steps = 0
@@ -49,7 +51,7 @@ class TrialHistory:
         self.truncation_events = 0
 
     def clear(self, env: int) -> None:
-        self._chunks[env], self.lengths[env] = [], 0
+        self._pieces[env], self.lengths[env] = [], 0
 
     def extend(self, env: int, observations: np.ndarray) -> None:
         """
@@ -60,21 +62,21 @@ class TrialHistory:
         """
         if len(observations) == 0:
             return
-        self._chunks[env].append(np.array(observations, copy=True))
+        self._pieces[env].append(np.array(observations, copy=True))
         self.lengths[env] += len(observations)
         if self.max_steps is not None and self.lengths[env] > self.max_steps:
             drop = int(self.lengths[env] - self.max_steps)
-            self._chunks[env] = [self.get(env)[drop:]]
+            self._pieces[env] = [self.get(env)[drop:]]
             self.lengths[env] = self.max_steps
             self.truncated_steps += drop
             self.truncation_events += 1
 
     def get(self, env: int) -> np.ndarray:
         """The env's trial observations, ``(length, *obs_shape)`` (empty before its first step)."""
-        chunks = self._chunks[env]
-        if len(chunks) > 1:  # consolidate once; later reads are free
-            self._chunks[env] = chunks = [np.concatenate(chunks)]
-        return chunks[0] if chunks else np.zeros((0,))
+        pieces = self._pieces[env]
+        if len(pieces) > 1:  # consolidate once; later reads are free
+            self._pieces[env] = pieces = [np.concatenate(pieces)]
+        return pieces[0] if pieces else np.zeros((0,))
 
     def advance(self, observations: np.ndarray, trial_starts: np.ndarray) -> None:
         """
@@ -144,8 +146,8 @@ def make_trial_history(observation_space: spaces.Space, n_envs: int, max_steps: 
 
 
 @dataclass
-class TrainingChunk:
-    """Loss steps ``[start, end)`` of one env in this rollout, and where its trial began."""
+class LossSpan:
+    """One env's loss steps ``[start, end)`` in this rollout (one training row), and where its trial began."""
 
     env: int
     start: int
@@ -153,33 +155,10 @@ class TrainingChunk:
     trial_start: int | None  # rollout step of the trial's first step, None if it began in an earlier rollout
 
 
-class MemoRolloutBuffer(RolloutBuffer):
+class TrialRowsMixin:
     """
-    SB3's rollout buffer (storage and GAE) whose minibatches are rows of per-env trial pieces.
-
-    Each env's rollout is cut at trial starts and into chunks of at most ``chunk_len`` steps. A
-    chunk's row is its trial prefix (from the trial history and this rollout) followed by its loss
-    steps. With ``prefix="window"`` the prefix from earlier rollouts starts at the env's window start
-    (a segment boundary, see :meth:`set_windows`) and the row continues the stored state there; with
-    ``prefix="state"`` a row is just its loss steps after the acting state stored at the chunk start.
-    Chunks are packed into minibatches of about ``batch_size`` loss transitions.
-
-    :param buffer_size: Steps per env per rollout (``n_steps``).
-    :param observation_space: Observation space.
-    :param action_space: Action space.
-    :param device: Device of the sampled tensors.
-    :param gae_lambda: GAE lambda.
-    :param gamma: Discount factor.
-    :param n_envs: Number of envs.
-    :param history: The trial history (prefixes of trials that began in earlier rollouts).
-    :param chunk_len: Longest run of loss steps in one row.
-    :param prefix: ``"grad"``/``"no_grad"``: rows start at their trial's first step; ``"window"``: rows
-        start at their trial's first step or at the env's window start; ``"state"``: rows start from the
-        stored acting state (see ``MemoPPO``).
-    :param prefix_grad_segments: With ``"grad"``, keep gradients only through the last ``k`` prefix segments.
-    :param gae_boundary: ``"trial"``: GAE bootstraps across inner episodes and stops only at trial ends (SB3's
-        episode ends); ``"inner_episode"``: it also stops at the inner-episode ends marked with
-        :meth:`mark_inner_episode_ends` (see ``MemoPPO``).
+    The row logic shared by :class:`MemoRolloutBuffer` and :class:`DictMemoRolloutBuffer`; SB3's buffer after it
+    in the bases gives the storage. See :class:`MemoRolloutBuffer` for the parameters.
     """
 
     def __init__(
@@ -192,30 +171,41 @@ class MemoRolloutBuffer(RolloutBuffer):
         gamma: float = 0.99,
         n_envs: int = 1,
         history: TrialHistory | DictTrialHistory | None = None,
-        chunk_len: int | None = None,
+        row_len: int | None = None,
         prefix: str = "grad",
         prefix_grad_segments: int | None = None,
         gae_boundary: str = "trial",
+        initial_state: Callable[[int], ActorCriticStates] | None = None,
     ) -> None:
-        self.gae_boundary = gae_boundary
-        super().__init__(buffer_size, observation_space, action_space, device, gae_lambda, gamma, n_envs)
-        self._setup_rows(observation_space, n_envs, history, chunk_len, prefix, prefix_grad_segments)
-
-    def _setup_rows(self, observation_space, n_envs, history, chunk_len, prefix, prefix_grad_segments) -> None:
         if prefix not in PREFIX_MODES:
             raise ValueError(f"Unknown prefix mode {prefix!r}: use one of {PREFIX_MODES}.")
-        if self.gae_boundary not in GAE_BOUNDARIES:
-            raise ValueError(f"Unknown gae_boundary {self.gae_boundary!r}: use one of {GAE_BOUNDARIES}.")
+        if gae_boundary not in GAE_BOUNDARIES:
+            raise ValueError(f"Unknown gae_boundary {gae_boundary!r}: use one of {GAE_BOUNDARIES}.")
+        if prefix in ("state", "window") and initial_state is None:
+            raise ValueError(f"prefix={prefix!r} rows start from states: pass initial_state (the policy's initial_state).")
+        super().__init__(buffer_size, observation_space, action_space, device, gae_lambda, gamma, n_envs)
+        self.gae_boundary = gae_boundary
         self.history = history if history is not None else make_trial_history(observation_space, n_envs)
-        self.chunk_len = chunk_len or self.buffer_size
+        self.row_len = row_len or self.buffer_size
         self.prefix = prefix
         # no_grad is a whole prefix without gradients
         self.prefix_grad_segments = 0 if prefix == "no_grad" else prefix_grad_segments
-        self.chunk_states: dict[int, MemoStates] = {}
-        self.fresh_states = None  # callable n -> MemoStates, set by the algorithm
-        # window_starts and window_states are set by reset(), which the parent's constructor calls
+        self.initial_state = initial_state
 
-    def set_windows(self, starts: np.ndarray, states: MemoStates | None) -> None:
+    def reset(self) -> None:
+        super().reset()
+        #: ``prefix="state"``: the acting state before each rollout step where a row may start, by step.
+        self.row_start_states: dict[int, ActorCriticStates] = {}
+        self._samples: dict[tuple[int, ...], MemoRolloutBufferSamples] = {}
+        self.window_starts, self.window_states = np.zeros(self.n_envs, dtype=np.int64), None
+        #: ``(n_steps, n_envs)``: 1 where the step ended an inner episode (also where the trial ended with it).
+        self.inner_episode_ends = np.zeros((self.buffer_size, self.n_envs), dtype=np.float32)
+        #: The loss steps ``[start, end)`` of the update the next :meth:`get` serves.
+        self.loss_range = (0, self.buffer_size)
+        self._gae_bootstrap: tuple[np.ndarray, np.ndarray] | None = None
+        self._n_gae_steps = self.buffer_size
+
+    def set_windows(self, starts: np.ndarray, states: ActorCriticStates | None) -> None:
         """
         Where ``prefix="window"`` rows of trials begun in earlier rollouts start, and the states there.
 
@@ -228,21 +218,6 @@ class MemoRolloutBuffer(RolloutBuffer):
         self.window_starts, self.window_states = np.asarray(starts, dtype=np.int64), states
         self._samples = {}
 
-    def reset(self) -> None:
-        super().reset()
-        self._reset_rows()
-
-    def _reset_rows(self) -> None:
-        self.chunk_states = {}
-        self._samples: dict[tuple[int, ...], MemoRolloutBufferSamples] = {}
-        self.window_starts, self.window_states = np.zeros(self.n_envs, dtype=np.int64), None
-        #: ``(n_steps, n_envs)``: 1 where the step ended an inner episode (also where the trial ended with it).
-        self.inner_episode_ends = np.zeros((self.buffer_size, self.n_envs), dtype=np.float32)
-        #: The loss steps ``[start, end)`` of the update the next :meth:`get` serves.
-        self.loss_range = (0, self.buffer_size)
-        self._gae_bootstrap: tuple[np.ndarray, np.ndarray] | None = None
-        self._n_gae_steps = self.buffer_size
-
     def mark_inner_episode_ends(self, ends: np.ndarray) -> None:
         """
         Mark which envs' next step (the one ``add`` stores next) ends an inner episode of their trial.
@@ -250,6 +225,33 @@ class MemoRolloutBuffer(RolloutBuffer):
         :param ends: ``(n_envs,)`` booleans.
         """
         self.inner_episode_ends[self.pos] = np.asarray(ends, dtype=np.float32)
+
+    # ------------------------------------------------------------------ storage
+    def needs_memo_states(self) -> bool:
+        """
+        Whether the next :meth:`add` keeps its ``memo_states``: with ``prefix="state"``, a row may start at that step.
+
+        The acting state is advanced in place, so the caller copies it before the step only where this is true.
+        """
+        # Rows start at trial starts (from an empty state), at multiples of row_len, and at a loss range's first
+        # step; a partial update's loss range begins where the previous one ended.
+        step = self.pos
+        return self.prefix == "state" and (step % self.row_len == 0 or step == self.loss_range[1])
+
+    def add(self, *args, memo_states: ActorCriticStates | None = None, **kwargs) -> None:
+        """
+        Store one step (SB3's ``add``), as RecurrentPPO's buffer does with ``lstm_states``.
+
+        :param args: SB3's ``add`` arguments: observation, action, reward, episode start, value, log-probability.
+        :param memo_states: The acting state before this step, kept as given (not copied) where
+            :meth:`needs_memo_states`; it may be ``None`` elsewhere.
+        :param kwargs: SB3's ``add`` keyword arguments.
+        """
+        if self.needs_memo_states():
+            if memo_states is None:
+                raise ValueError(f"prefix='state' rows may start at step {self.pos}: add() needs its memo_states.")
+            self.row_start_states[self.pos] = memo_states
+        super().add(*args, **kwargs)
 
     def set_loss_range(self, start: int, end: int) -> None:
         """
@@ -300,14 +302,14 @@ class MemoRolloutBuffer(RolloutBuffer):
         self._samples = {}
 
     # ------------------------------------------------------------------ layout
-    def chunks(self) -> list[TrainingChunk]:
+    def loss_spans(self) -> list[LossSpan]:
         """
         Every env's loss steps (``loss_range``, set by :meth:`set_loss_range`; by default the whole rollout),
-        cut at trial starts and at multiples of ``chunk_len``.
+        cut at trial starts and at multiples of ``row_len``: one span per training row.
         """
         out = []
         first, end = self.loss_range
-        grid = set(range(0, end, self.chunk_len))
+        grid = set(range(0, end, self.row_len))
         for env in range(self.n_envs):
             starts = set(np.flatnonzero(self.episode_starts[:end, env] > 0.5).tolist())
             cuts = sorted(grid | starts | {first, end})
@@ -316,21 +318,21 @@ class MemoRolloutBuffer(RolloutBuffer):
                 if a in starts:
                     trial_start = a
                 if a >= first:
-                    out.append(TrainingChunk(env, a, b, trial_start))
+                    out.append(LossSpan(env, a, b, trial_start))
         return out
 
-    def _pack(self, chunks: list[TrainingChunk], batch_size: int) -> list[tuple[int, ...]]:
-        """Balance chunks over ``ceil(total / batch_size)`` minibatches (longest first, random ties); chunk indices."""
-        total = sum(c.end - c.start for c in chunks)
+    def _pack(self, spans: list[LossSpan], batch_size: int) -> list[tuple[int, ...]]:
+        """Balance spans over ``ceil(total / batch_size)`` minibatches (longest first, random ties); span indices."""
+        total = sum(s.end - s.start for s in spans)
         n_batches = max(1, -(-total // batch_size))
-        order = np.random.permutation(len(chunks))
-        order = sorted(order, key=lambda i: -(chunks[i].end - chunks[i].start))
+        order = np.random.permutation(len(spans))
+        order = sorted(order, key=lambda i: -(spans[i].end - spans[i].start))
         bins: list[list[int]] = [[] for _ in range(n_batches)]
         loads = np.zeros(n_batches, dtype=np.int64)
         for i in order:
             k = int(np.argmin(loads))
             bins[k].append(int(i))
-            loads[k] += chunks[i].end - chunks[i].start
+            loads[k] += spans[i].end - spans[i].start
         # A one-transition minibatch has no advantage std (PPO's normalisation gives NaN): merge it into another.
         for k in np.flatnonzero(loads == 1):
             others = [j for j in range(n_batches) if j != k and loads[j] > 0]
@@ -341,23 +343,20 @@ class MemoRolloutBuffer(RolloutBuffer):
                 bins[k], loads[k] = [], 0
         return [tuple(sorted(bins[k])) for k in np.random.permutation(n_batches) if bins[k]]
 
-    def _row_observations(self, chunk: TrainingChunk) -> tuple[ObsArray, int]:
-        """The observations of a chunk's row and the index of its first loss step."""
-        obs = self._observations()
-        e = chunk.env
+    def _row_observations(self, span: LossSpan) -> tuple[ObsArray, int]:
+        """The observations of a span's row and the index of its first loss step."""
+        obs = self.observations
+        e = span.env
         if self.prefix == "state":
-            return _take(obs, slice(chunk.start, chunk.end), e), 0
-        begin = chunk.trial_start if chunk.trial_start is not None else 0
-        part = _take(obs, slice(begin, chunk.end), e)
-        if chunk.trial_start is None and self.history.lengths[e] > 0:
+            return _take(obs, slice(span.start, span.end), e), 0
+        begin = span.trial_start if span.trial_start is not None else 0
+        part = _take(obs, slice(begin, span.end), e)
+        if span.trial_start is None and self.history.lengths[e] > 0:
             skip = int(self.window_starts[e]) if self.prefix == "window" else 0
             history = _take(self.history.get(e), slice(skip, None))
             part = _concat(history, part)
-            return part, int(self.history.lengths[e]) - skip + chunk.start - begin
-        return part, chunk.start - begin
-
-    def _observations(self) -> ObsArray:
-        return self.observations
+            return part, int(self.history.lengths[e]) - skip + span.start - begin
+        return part, span.start - begin
 
     # ------------------------------------------------------------------ sampling
     def get(self, batch_size: int | None = None) -> Generator[MemoRolloutBufferSamples, None, None]:
@@ -369,21 +368,21 @@ class MemoRolloutBuffer(RolloutBuffer):
 
         :param batch_size: Loss transitions per minibatch (default: the whole rollout).
         """
-        chunks = self._loss_chunks()
-        batch_size = batch_size or sum(c.end - c.start for c in chunks)
+        spans = self._checked_loss_spans()
+        batch_size = batch_size or sum(s.end - s.start for s in spans)
         # Rows do not depend on the weights: a minibatch that recurs in the next epoch (always, when one
         # minibatch holds the whole rollout) is reused instead of rebuilt. Only the last epoch's are kept.
         previous, self._samples = self._samples, {}
-        for group in self._pack(chunks, batch_size):
+        for group in self._pack(spans, batch_size):
             samples = previous.get(group)
             if samples is None:
-                samples = self._get_samples([chunks[i] for i in group])
+                samples = self._get_samples([spans[i] for i in group])
             self._samples[group] = samples
             yield samples
 
-    def _loss_chunks(self) -> list[TrainingChunk]:
+    def _checked_loss_spans(self) -> list[LossSpan]:
         assert self.full or self.pos >= self.loss_range[1], "The rollout buffer must hold the loss steps before sampling."
-        return self.chunks()
+        return self.loss_spans()
 
     def all_rows(
         self, batch_size: int | None = None
@@ -393,10 +392,10 @@ class MemoRolloutBuffer(RolloutBuffer):
 
         :param batch_size: Loss transitions per minibatch (default: the whole rollout).
         """
-        chunks = self._loss_chunks()
-        batch_size = batch_size or sum(c.end - c.start for c in chunks)
-        for group in self._pack(chunks, batch_size):
-            members = [chunks[i] for i in group]
+        spans = self._checked_loss_spans()
+        batch_size = batch_size or sum(s.end - s.start for s in spans)
+        for group in self._pack(spans, batch_size):
+            members = [spans[i] for i in group]
             yield self._get_samples(members), *_loss_indices(members)
 
     def set_old_policy(self, t_idx: np.ndarray, e_idx: np.ndarray, log_probs: np.ndarray, values: np.ndarray) -> None:
@@ -414,23 +413,23 @@ class MemoRolloutBuffer(RolloutBuffer):
         self.values[t_idx, e_idx] = values
         self._samples = {}
 
-    def _get_samples(self, group: list[TrainingChunk]) -> MemoRolloutBufferSamples:  # type: ignore[override]
-        rows, loss_start = zip(*(self._row_observations(c) for c in group), strict=True)
+    def _get_samples(self, group: list[LossSpan]) -> MemoRolloutBufferSamples:
+        rows, loss_start = zip(*(self._row_observations(s) for s in group), strict=True)
         lengths = np.array([_length(r) for r in rows])
         t_idx, e_idx = _loss_indices(group)
         init_state = None
         if self.prefix == "state":
-            init_state = self.fresh_states(len(group))
+            init_state = self.initial_state(len(group))
             by_start: dict[int, list[int]] = {}
-            for r, c in enumerate(group):
-                if c.trial_start != c.start:  # continues the acting state stored at the chunk start
-                    by_start.setdefault(c.start, []).append(r)
+            for r, s in enumerate(group):
+                if s.trial_start != s.start:  # continues the acting state stored at the row's start
+                    by_start.setdefault(s.start, []).append(r)
             for start, rows_ in by_start.items():
-                init_state.assign(rows_, self.chunk_states[start].select([group[r].env for r in rows_]))
+                init_state.assign(rows_, self.row_start_states[start].select([group[r].env for r in rows_]))
         elif self.prefix == "window":
-            windowed = [r for r, c in enumerate(group) if c.trial_start is None and self.window_starts[c.env] > 0]
+            windowed = [r for r, s in enumerate(group) if s.trial_start is None and self.window_starts[s.env] > 0]
             if windowed:
-                init_state = self.fresh_states(len(group))
+                init_state = self.initial_state(len(group))
                 init_state.assign(windowed, self.window_states.select([group[r].env for r in windowed]))
         memo_rows = MemoRows(
             observations=self._to_torch_obs(pad_rows(rows, int(lengths.max()))),
@@ -452,13 +451,23 @@ class MemoRolloutBuffer(RolloutBuffer):
             mask=th.ones(n, device=self.device),
         )
 
-    def _to_torch_obs(self, obs: ObsArray):
+    def _to_torch_obs(self, obs: ObsArray) -> TensorObs:
+        if isinstance(obs, dict):
+            return {key: self.to_torch(value) for key, value in obs.items()}
         return self.to_torch(obs)
 
 
-class DictMemoRolloutBuffer(DictRolloutBuffer, MemoRolloutBuffer):
+class MemoRolloutBuffer(TrialRowsMixin, RolloutBuffer):
     """
-    :class:`MemoRolloutBuffer` for Dict observations.
+    SB3's rollout buffer (storage and GAE) whose minibatches are rows of per-env trial pieces.
+
+    Each env's loss steps are cut at trial starts and into spans of at most ``row_len`` steps (see
+    :meth:`~TrialRowsMixin.loss_spans`). A span's row is its trial prefix (from the trial history and this rollout)
+    followed by its loss steps. With ``prefix="window"`` the prefix from earlier rollouts starts at the
+    env's window start (a segment boundary, see :meth:`~TrialRowsMixin.set_windows`) and the row continues the stored
+    state there; with ``prefix="state"`` a row is just its loss steps after the acting state that
+    :meth:`~TrialRowsMixin.add` kept at the row's start. Rows are packed into minibatches of about ``batch_size`` loss
+    transitions.
 
     :param buffer_size: Steps per env per rollout (``n_steps``).
     :param observation_space: Observation space.
@@ -467,51 +476,44 @@ class DictMemoRolloutBuffer(DictRolloutBuffer, MemoRolloutBuffer):
     :param gae_lambda: GAE lambda.
     :param gamma: Discount factor.
     :param n_envs: Number of envs.
-    :param history: The trial history.
-    :param chunk_len: Longest run of loss steps in one row.
+    :param history: The trial history (prefixes of trials that began in earlier rollouts).
+    :param row_len: Longest run of loss steps in one row (default: ``buffer_size``).
+    :param prefix: ``"grad"``/``"no_grad"``: rows start at their trial's first step; ``"window"``: rows
+        start at their trial's first step or at the env's window start; ``"state"``: rows start from the
+        stored acting state (see ``MemoPPO``).
+    :param prefix_grad_segments: With ``"grad"``, keep gradients only through the last ``k`` prefix segments.
+    :param gae_boundary: ``"trial"``: GAE bootstraps across inner episodes and stops only at trial ends (SB3's
+        episode ends); ``"inner_episode"``: it also stops at the inner-episode ends marked with
+        :meth:`~TrialRowsMixin.mark_inner_episode_ends` (see ``MemoPPO``).
+    :param initial_state: ``n -> ActorCriticStates``, the empty state of ``n`` rows (the policy's
+        ``initial_state``), which ``"state"`` and ``"window"`` rows fill with the states they continue.
+    """
+
+
+class DictMemoRolloutBuffer(TrialRowsMixin, DictRolloutBuffer):
+    """
+    :class:`MemoRolloutBuffer` for Dict observations (SB3's ``DictRolloutBuffer`` storage).
+
+    :param buffer_size: Steps per env per rollout (``n_steps``).
+    :param observation_space: Observation space.
+    :param action_space: Action space.
+    :param device: Device of the sampled tensors.
+    :param gae_lambda: GAE lambda.
+    :param gamma: Discount factor.
+    :param n_envs: Number of envs.
+    :param history: The trial history (a :class:`DictTrialHistory`).
+    :param row_len: See :class:`MemoRolloutBuffer`.
     :param prefix: See :class:`MemoRolloutBuffer`.
     :param prefix_grad_segments: See :class:`MemoRolloutBuffer`.
     :param gae_boundary: See :class:`MemoRolloutBuffer`.
+    :param initial_state: See :class:`MemoRolloutBuffer`.
     """
 
-    def __init__(
-        self,
-        buffer_size: int,
-        observation_space: spaces.Dict,
-        action_space: spaces.Space,
-        device: th.device | str = "auto",
-        gae_lambda: float = 1,
-        gamma: float = 0.99,
-        n_envs: int = 1,
-        history: DictTrialHistory | None = None,
-        chunk_len: int | None = None,
-        prefix: str = "grad",
-        prefix_grad_segments: int | None = None,
-        gae_boundary: str = "trial",
-    ) -> None:
-        self.gae_boundary = gae_boundary
-        DictRolloutBuffer.__init__(self, buffer_size, observation_space, action_space, device, gae_lambda, gamma, n_envs)
-        self.fresh_states = None
-        self._setup_rows(observation_space, n_envs, history, chunk_len, prefix, prefix_grad_segments)
 
-    def reset(self) -> None:
-        DictRolloutBuffer.reset(self)
-        self._reset_rows()
-
-    def get(self, batch_size: int | None = None) -> Generator[MemoRolloutBufferSamples, None, None]:
-        return MemoRolloutBuffer.get(self, batch_size)
-
-    def _get_samples(self, group: list[TrainingChunk]) -> MemoRolloutBufferSamples:  # type: ignore[override]
-        return MemoRolloutBuffer._get_samples(self, group)
-
-    def _to_torch_obs(self, obs: dict[str, np.ndarray]) -> dict[str, th.Tensor]:
-        return {key: self.to_torch(value) for key, value in obs.items()}
-
-
-def _loss_indices(group: list[TrainingChunk]) -> tuple[np.ndarray, np.ndarray]:
+def _loss_indices(group: list[LossSpan]) -> tuple[np.ndarray, np.ndarray]:
     """The ``(t_idx, e_idx)`` of a minibatch's loss steps, row by row, in time order."""
-    t_idx = np.concatenate([np.arange(c.start, c.end) for c in group])
-    e_idx = np.concatenate([np.full(c.end - c.start, c.env) for c in group])
+    t_idx = np.concatenate([np.arange(s.start, s.end) for s in group])
+    e_idx = np.concatenate([np.full(s.end - s.start, s.env) for s in group])
     return t_idx, e_idx
 
 

@@ -25,7 +25,7 @@ from stable_baselines3.common.torch_layers import (
 from stable_baselines3.common.type_aliases import PyTorchObs, Schedule
 from torch import nn
 
-from sb3_memo.common.type_aliases import MemoRows, MemoStates
+from sb3_memo.common.type_aliases import ActorCriticStates, MemoRows
 from sb3_memo.memory import MemoConfig, MemoTransformer
 
 
@@ -174,7 +174,7 @@ class MemoActorCriticPolicy(ActorCriticPolicy):
         return BasePolicy.extract_features(self, obs, extractor)
 
     # ------------------------------------------------------------------ acting path
-    def initial_state(self, n_envs: int, max_steps: int | None = None) -> MemoStates:
+    def initial_state(self, n_envs: int, max_steps: int | None = None) -> ActorCriticStates:
         """
         Empty memory for ``n_envs`` envs.
 
@@ -183,7 +183,7 @@ class MemoActorCriticPolicy(ActorCriticPolicy):
         :return: The state.
         """
         vf = None if self.critic_memory is None else self.critic_memory.initial_state(n_envs, self.device, max_steps)
-        return MemoStates(self.memory.initial_state(n_envs, self.device, max_steps), vf)
+        return ActorCriticStates(self.memory.initial_state(n_envs, self.device, max_steps), vf)
 
     def _inner_starts(self, obs: PyTorchObs) -> th.Tensor | None:
         """``(*batch)`` inner-episode-start flags read from the observation, where the memory uses them, else ``None``."""
@@ -196,7 +196,7 @@ class MemoActorCriticPolicy(ActorCriticPolicy):
         return obs[..., flag] > 0.5
 
     def _step_latents(
-        self, obs: PyTorchObs, state: MemoStates, episode_starts: th.Tensor, actor: bool = True, critic: bool = True
+        self, obs: PyTorchObs, state: ActorCriticStates, episode_starts: th.Tensor, actor: bool = True, critic: bool = True
     ) -> tuple[th.Tensor | None, th.Tensor | None]:
         """
         One cached memory step of every core (all advance, so ``state`` stays one consistent trial); updates
@@ -215,8 +215,8 @@ class MemoActorCriticPolicy(ActorCriticPolicy):
         return latent_pi, latent_vf
 
     def forward(
-        self, obs: PyTorchObs, state: MemoStates, episode_starts: th.Tensor, deterministic: bool = False
-    ) -> tuple[th.Tensor, th.Tensor, th.Tensor, MemoStates]:
+        self, obs: PyTorchObs, state: ActorCriticStates, episode_starts: th.Tensor, deterministic: bool = False
+    ) -> tuple[th.Tensor, th.Tensor, th.Tensor, ActorCriticStates]:
         """
         Act for every env (advances ``state`` in place).
 
@@ -234,8 +234,8 @@ class MemoActorCriticPolicy(ActorCriticPolicy):
         return actions, self.value_net(latent_vf), log_prob, state
 
     def get_distribution(
-        self, obs: PyTorchObs, state: MemoStates, episode_starts: th.Tensor
-    ) -> tuple[Distribution, MemoStates]:
+        self, obs: PyTorchObs, state: ActorCriticStates, episode_starts: th.Tensor
+    ) -> tuple[Distribution, ActorCriticStates]:
         """
         The action distribution for every env (advances ``state`` in place).
 
@@ -247,7 +247,7 @@ class MemoActorCriticPolicy(ActorCriticPolicy):
         latent_pi, _ = self._step_latents(obs, state, episode_starts, critic=False)
         return self._get_action_dist_from_latent(latent_pi), state
 
-    def predict_values(self, obs: PyTorchObs, state: MemoStates, episode_starts: th.Tensor) -> th.Tensor:
+    def predict_values(self, obs: PyTorchObs, state: ActorCriticStates, episode_starts: th.Tensor) -> th.Tensor:
         """
         Values for every env (advances ``state`` in place: pass a copy to peek, e.g. ``state.select(...)``).
 
@@ -260,18 +260,18 @@ class MemoActorCriticPolicy(ActorCriticPolicy):
         return self.value_net(latent_vf)
 
     def _predict(
-        self, observation: PyTorchObs, state: MemoStates, episode_start: th.Tensor, deterministic: bool = False
-    ) -> tuple[th.Tensor, MemoStates]:
+        self, observation: PyTorchObs, state: ActorCriticStates, episode_start: th.Tensor, deterministic: bool = False
+    ) -> tuple[th.Tensor, ActorCriticStates]:
         distribution, state = self.get_distribution(observation, state, episode_start)
         return distribution.get_actions(deterministic=deterministic), state
 
     def predict(
         self,
         observation: np.ndarray | dict[str, np.ndarray],
-        state: MemoStates | None = None,
+        state: ActorCriticStates | None = None,
         episode_start: np.ndarray | None = None,
         deterministic: bool = False,
-    ) -> tuple[np.ndarray, MemoStates]:
+    ) -> tuple[np.ndarray, ActorCriticStates]:
         """
         Actions for observations, threading the memory as an opaque state.
 
@@ -295,9 +295,9 @@ class MemoActorCriticPolicy(ActorCriticPolicy):
         n_envs = first.shape[0]
         if state is None:
             state = self.initial_state(n_envs)
-        elif not isinstance(state, MemoStates):
+        elif not isinstance(state, ActorCriticStates):
             raise ValueError(
-                f"state must be the MemoStates returned by a previous predict() call (or None), got {type(state)}."
+                f"state must be the ActorCriticStates returned by a previous predict() call (or None), got {type(state)}."
             )
         elif state.pi.batch_size != n_envs:
             raise ValueError(
@@ -327,7 +327,7 @@ class MemoActorCriticPolicy(ActorCriticPolicy):
             actions = actions.squeeze(axis=0)
         return actions, state
 
-    def check_state(self, state: MemoStates) -> None:
+    def check_state(self, state: ActorCriticStates) -> None:
         """
         Raise a ``ValueError`` naming the fix if ``state`` was not made for this policy's memory.
 
@@ -474,7 +474,9 @@ class MemoActorCriticPolicy(ActorCriticPolicy):
         return self.value_net(latent_vf), distribution.log_prob(actions), distribution.entropy()
 
     @th.no_grad()
-    def states_from_rows(self, obs: PyTorchObs, lengths: th.Tensor, init_state: MemoStates | None = None) -> MemoStates:
+    def states_from_rows(
+        self, obs: PyTorchObs, lengths: th.Tensor, init_state: ActorCriticStates | None = None
+    ) -> ActorCriticStates:
         """
         Acting states rebuilt from whole trials (the refresh): fixed ``l_seg``, as when acting.
 
@@ -499,7 +501,7 @@ class MemoActorCriticPolicy(ActorCriticPolicy):
                     return_state=True,
                 )[1]
             )
-        return MemoStates(states[0], states[1] if len(states) > 1 else None)
+        return ActorCriticStates(states[0], states[1] if len(states) > 1 else None)
 
 
 class MemoActorCriticCnnPolicy(MemoActorCriticPolicy):

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import warnings
 from dataclasses import dataclass, field
 from typing import NamedTuple
 
@@ -13,9 +14,10 @@ from sb3_memo.memory import MemoState
 TensorObs = th.Tensor | dict[str, th.Tensor]
 
 
-class MemoStates(NamedTuple):
+class ActorCriticStates(NamedTuple):
     """
-    Acting state of a :class:`~sb3_memo.common.policies.MemoActorCriticPolicy` (RecurrentPPO's ``RNNStates`` shape).
+    Acting state of a :class:`~sb3_memo.common.policies.MemoActorCriticPolicy`: one
+    :class:`~sb3_memo.memory.MemoState` per memory core, as RecurrentPPO's ``RNNStates(pi, vf)``.
 
     :param pi: State of the shared (or actor) memory core.
     :param vf: State of the critic's own core, or ``None`` when the trunk is shared.
@@ -24,13 +26,13 @@ class MemoStates(NamedTuple):
     pi: MemoState
     vf: MemoState | None
 
-    def select(self, indices) -> MemoStates:
-        return MemoStates(self.pi.select(indices), None if self.vf is None else self.vf.select(indices))
+    def select(self, indices) -> ActorCriticStates:
+        return ActorCriticStates(self.pi.select(indices), None if self.vf is None else self.vf.select(indices))
 
-    def clone(self) -> MemoStates:
-        return MemoStates(self.pi.clone(), None if self.vf is None else self.vf.clone())
+    def clone(self) -> ActorCriticStates:
+        return ActorCriticStates(self.pi.clone(), None if self.vf is None else self.vf.clone())
 
-    def assign(self, indices, other: MemoStates) -> None:
+    def assign(self, indices, other: ActorCriticStates) -> None:
         self.pi.assign(indices, other.pi)
         if self.vf is not None and other.vf is not None:
             self.vf.assign(indices, other.vf)
@@ -57,7 +59,7 @@ class MemoRows:
     observations: TensorObs
     lengths: th.Tensor
     loss_start: th.Tensor
-    init_state: MemoStates | None = None
+    init_state: ActorCriticStates | None = None
     prefix_grad_segments: int | None = None
     plans: dict[int, dict] = field(default_factory=dict, repr=False)
 
@@ -83,3 +85,16 @@ class MemoRolloutBufferSamples(NamedTuple):
     lstm_states: MemoRows
     episode_starts: th.Tensor
     mask: th.Tensor
+
+
+def __getattr__(name: str):
+    # The pair was named MemoStates, one letter away from the core's MemoState; code that imports the old name
+    # (e.g. for an isinstance check on predict()'s state) keeps working, with a warning.
+    if name == "MemoStates":
+        warnings.warn(
+            "sb3_memo.common.type_aliases.MemoStates is now ActorCriticStates: import that name instead.",
+            DeprecationWarning,
+            stacklevel=2,
+        )
+        return ActorCriticStates
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

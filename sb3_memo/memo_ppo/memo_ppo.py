@@ -45,7 +45,7 @@ from sb3_memo.common.buffers import (
     pad_rows,
 )
 from sb3_memo.common.policies import MemoActorCriticPolicy
-from sb3_memo.common.type_aliases import MemoStates
+from sb3_memo.common.type_aliases import ActorCriticStates
 from sb3_memo.memo_ppo.policies import CnnMemoPolicy, MemoPolicy, MlpMemoPolicy, MultiInputMemoPolicy
 
 #: The type of the model itself: ``learn()`` returns the model it was called on, as in SB3.
@@ -216,7 +216,7 @@ class MemoPPO(RecurrentPPO):
         self.max_history, self.refresh = max_history, refresh
         self.refresh_seconds = 0.0  # total spent refreshing (for benchmarks)
         # (window starts, states there) built by the refresh for the next update's "window" rows
-        self._window_stash: tuple[np.ndarray, MemoStates | None] | None = None
+        self._window_stash: tuple[np.ndarray, ActorCriticStates | None] | None = None
         super().__init__(
             policy,
             env,
@@ -315,8 +315,8 @@ class MemoPPO(RecurrentPPO):
         if not isinstance(self.policy, MemoActorCriticPolicy):
             raise ValueError("MemoPPO needs a MemoActorCriticPolicy (e.g. 'MemoPolicy', 'MlpPolicy', 'CnnPolicy').")
         cfg = self.policy.memory_config
-        chunk_len = min(self.n_steps, self.batch_size)
-        self._warn_about_gradients(cfg.uses_summaries, cfg.l_seg, chunk_len)
+        row_len = min(self.n_steps, self.batch_size)
+        self._warn_about_gradients(cfg.uses_summaries, cfg.l_seg, row_len)
 
         self.trial_history = make_trial_history(self.observation_space, self.n_envs, self.max_history)
         buffer_cls = DictMemoRolloutBuffer if isinstance(self.observation_space, spaces.Dict) else MemoRolloutBuffer
@@ -329,12 +329,12 @@ class MemoPPO(RecurrentPPO):
             gae_lambda=self.gae_lambda,
             n_envs=self.n_envs,
             history=self.trial_history,
-            chunk_len=chunk_len,
+            row_len=row_len,
             prefix=self.train_prefix,
             prefix_grad_segments=None if self.train_prefix == "window" else self.prefix_grad_segments,
             gae_boundary=self.gae_boundary,
+            initial_state=self.policy.initial_state,
         )
-        self.rollout_buffer.fresh_states = self.policy.initial_state
         self._last_lstm_states = self.policy.initial_state(self.n_envs)
 
         self.clip_range = FloatSchedule(self.clip_range)
@@ -413,13 +413,13 @@ class MemoPPO(RecurrentPPO):
             )
         return self.init_report
 
-    def _warn_about_gradients(self, uses_summaries: bool, l_seg: int, chunk_len: int) -> None:
+    def _warn_about_gradients(self, uses_summaries: bool, l_seg: int, row_len: int) -> None:
         if not uses_summaries:
             return
         constant_prefix = self.train_prefix in ("no_grad", "state") or self.prefix_grad_segments == 0
-        if constant_prefix and chunk_len < 2 * l_seg:
+        if constant_prefix and row_len < 2 * l_seg:
             warnings.warn(
-                f"With train_prefix={self.train_prefix!r}, a training row holds at most {chunk_len} loss steps "
+                f"With train_prefix={self.train_prefix!r}, a training row holds at most {row_len} loss steps "
                 f"(min(n_steps, batch_size)) but a summary is written every l_seg={l_seg} steps: the summary writer "
                 f"gets gradients only when a row writes and then reads a summary. Use n_steps and batch_size >= "
                 f"{2 * l_seg}, or train_prefix='window' or 'grad'.",
@@ -435,7 +435,7 @@ class MemoPPO(RecurrentPPO):
         n_rollout_steps: int,
     ) -> bool:
         assert self._last_obs is not None, "No previous observation was provided"
-        assert isinstance(rollout_buffer, MemoRolloutBuffer)
+        assert isinstance(rollout_buffer, (MemoRolloutBuffer, DictMemoRolloutBuffer))
         self.policy.set_training_mode(False)
         n_steps = 0
         self._last_update_step = 0
@@ -444,14 +444,14 @@ class MemoPPO(RecurrentPPO):
             self.policy.reset_noise(env.num_envs)
         callback.on_rollout_start()
 
-        state: MemoStates = self._last_lstm_states
+        state: ActorCriticStates = self._last_lstm_states
         attended = th.zeros((), device=self.device)  # summed on device: no host sync per step
         while n_steps < n_rollout_steps:
             if self.use_sde and self.sde_sample_freq > 0 and n_steps % self.sde_sample_freq == 0:
                 self.policy.reset_noise(env.num_envs)
             self._check_finite(self._last_obs)
-            if self.train_prefix == "state" and (n_steps % rollout_buffer.chunk_len == 0 or n_steps == self._last_update_step):
-                rollout_buffer.chunk_states[n_steps] = state.clone()  # a partial update's rows start here too
+            # The forward advances the state in place: copy it first only where the buffer keeps it for its rows.
+            state_before = state.clone() if rollout_buffer.needs_memo_states() else None
 
             with th.no_grad():
                 obs_tensor = obs_as_tensor(self._last_obs, self.device)
@@ -499,7 +499,9 @@ class MemoPPO(RecurrentPPO):
                     rewards[idx] += self.gamma * terminal_value.item()
 
             rollout_buffer.mark_inner_episode_ends(inner_ends)
-            rollout_buffer.add(self._last_obs, actions, rewards, self._last_episode_starts, values, log_probs)
+            rollout_buffer.add(
+                self._last_obs, actions, rewards, self._last_episode_starts, values, log_probs, memo_states=state_before
+            )
             self._last_obs = new_obs
             self._last_episode_starts = dones
             if self.partial_updates and n_steps % self.partial_update_interval == 0 and n_steps < n_rollout_steps:
@@ -549,7 +551,7 @@ class MemoPPO(RecurrentPPO):
         """Rollout steps between two updates (``n_steps`` without partial updates)."""
         return self.n_steps // (self.partial_updates + 1)
 
-    def _partial_update(self, t: int, state: MemoStates) -> MemoStates:
+    def _partial_update(self, t: int, state: ActorCriticStates) -> ActorCriticStates:
         """
         A partial update after ``t`` steps of the rollout: PPO on the steps since the previous update, whose rows
         keep their trial prefix, then the refresh from the history and the rollout so far. Returns the state.
@@ -735,10 +737,10 @@ class MemoPPO(RecurrentPPO):
         self,
         envs: list[int],
         steps: np.ndarray | None = None,
-        start_states: MemoStates | None = None,
+        start_states: ActorCriticStates | None = None,
         starts: np.ndarray | None = None,
         trials: list[np.ndarray | dict[str, np.ndarray]] | None = None,
-    ) -> MemoStates:
+    ) -> ActorCriticStates:
         """
         The acting state of the given envs, rebuilt from their trial history.
 

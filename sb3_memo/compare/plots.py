@@ -1,5 +1,5 @@
 """
-PNG figures of ``sb3-memo compare`` (matplotlib, no display needed).
+PNG figures of ``sb3-memo compare`` (matplotlib, no display needed); ``sb3-memo ablate`` draws with the same helpers.
 
 - ``learning_curves.png``: eval return (and success, where reported) against env-steps, mean ± std over seeds;
 - ``icl_curve.png`` (trial envs): return, success and SPL of the final models by episode index within the trial
@@ -15,10 +15,12 @@ from typing import Any
 
 import numpy as np
 
-ICL_METRICS = ("return", "success", "spl")
+from sb3_memo.common.callbacks import ICL_METRICS
+from sb3_memo.compare.report import done_runs
 
 
-def _pyplot() -> Any:
+def pyplot() -> Any:
+    """``matplotlib.pyplot`` on the ``Agg`` backend (files only, no display)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -27,12 +29,15 @@ def _pyplot() -> Any:
     return plt
 
 
-def _done(runs: list[dict[str, Any]], algo: str) -> list[dict[str, Any]]:
-    return [r for r in runs if r["algo"] == algo and r["status"] == "done" and r["evaluations"]]
+def band(ax: Any, x: np.ndarray, rows: list[list[float | None]], label: str) -> None:
+    """
+    Plot the mean over rows (seeds) with a ± std band; rows may be ragged and hold ``None``.
 
-
-def _band(ax: Any, x: np.ndarray, rows: list[list[float | None]], label: str) -> None:
-    """Plot the mean over rows (seeds) with a ± std band; rows may be ragged and hold ``None``."""
+    :param ax: The matplotlib axes.
+    :param x: The x values (at least as many as the longest row).
+    :param rows: One row of y values per seed.
+    :param label: The line's label.
+    """
     width = max(len(r) for r in rows)
     values = np.full((len(rows), width), np.nan)
     for i, row in enumerate(rows):
@@ -47,20 +52,20 @@ def _band(ax: Any, x: np.ndarray, rows: list[list[float | None]], label: str) ->
 
 def plot_learning_curves(path: Path, meta: dict[str, Any], runs: list[dict[str, Any]]) -> Path | None:
     """Eval return (and success) against env-steps, one line per algorithm (mean ± std over seeds)."""
-    curves = {algo: _done(runs, algo) for algo in meta["algos"]}
+    curves = {algo: done_runs(runs, algo) for algo in meta["algos"]}
     if not any(curves.values()):
         return None
     with_success = any(e.get("success") is not None for rs in curves.values() for r in rs for e in r["evaluations"])
-    plt = _pyplot()
+    plt = pyplot()
     fig, axes = plt.subplots(1, 2 if with_success else 1, figsize=(11 if with_success else 6, 4), squeeze=False)
     for algo, algo_runs in curves.items():
         if not algo_runs:
             continue
         steps = [[e["env_steps"] for e in r["evaluations"]] for r in algo_runs]
         x = np.array([np.mean(column) for column in _columns(steps)])
-        _band(axes[0, 0], x, [[e["return_mean"] for e in r["evaluations"]] for r in algo_runs], algo)
+        band(axes[0, 0], x, [[e["return_mean"] for e in r["evaluations"]] for r in algo_runs], algo)
         if with_success:
-            _band(axes[0, 1], x, [[e.get("success") for e in r["evaluations"]] for r in algo_runs], algo)
+            band(axes[0, 1], x, [[e.get("success") for e in r["evaluations"]] for r in algo_runs], algo)
     axes[0, 0].set_ylabel("eval return")
     if with_success:
         axes[0, 1].set_ylabel("eval success")
@@ -69,7 +74,7 @@ def plot_learning_curves(path: Path, meta: dict[str, Any], runs: list[dict[str, 
         ax.grid(alpha=0.3)
         ax.legend()
     fig.suptitle(f"{meta['env']}: mean ± std over seeds")
-    return _save(fig, path)
+    return save_figure(fig, path)
 
 
 def _columns(rows: list[list[float]]) -> list[list[float]]:
@@ -87,12 +92,15 @@ def _icl_axes(plt: Any, metrics: list[str], title: str) -> tuple[Any, Any]:
     return fig, axes[0]
 
 
-def _common_episodes(curve: dict[str, Any]) -> dict[str, Any]:
+def common_episodes(curve: dict[str, Any]) -> dict[str, Any]:
     """
     ``curve`` cut to the episode indices that at least half of its trials reached.
 
     Later indices are reached only by the trials whose episodes were short, often one or two of them: their mean
     is noise and would read as an in-context gain (or loss) that is not there.
+
+    :param curve: An in-context-learning curve (:func:`~sb3_memo.common.callbacks.icl_curve`).
+    :return: The cut curve (``curve`` itself when it has no ``n_trials``).
     """
     counts = curve.get("n_trials")
     if not counts:
@@ -107,41 +115,42 @@ def _icl_metrics(curves: list[dict[str, Any]]) -> list[str]:
 
 def plot_icl(path: Path, meta: dict[str, Any], runs: list[dict[str, Any]]) -> Path | None:
     """The in-context-learning curve of the final models (trial envs only): metric by episode index."""
-    finals = {algo: [r["evaluations"][-1].get("icl") for r in _done(runs, algo)] for algo in meta["algos"]}
-    finals = {algo: [_common_episodes(c) for c in curves if c] for algo, curves in finals.items()}
+    finals = {algo: [r["evaluations"][-1].get("icl") for r in done_runs(runs, algo)] for algo in meta["algos"]}
+    finals = {algo: [common_episodes(c) for c in curves if c] for algo, curves in finals.items()}
     metrics = _icl_metrics([c for curves in finals.values() for c in curves])
     if not metrics:
         return None
-    plt = _pyplot()
+    plt = pyplot()
     trial = f" ({meta['eval_trial_steps']}-step eval trials)" if meta.get("eval_trial_steps") else ""
     fig, axes = _icl_axes(plt, metrics, f"{meta['env']}: in-context learning of the final models{trial}")
     for algo, curves in finals.items():
         if curves:
             for ax, metric in zip(axes, metrics, strict=True):
                 rows = [c.get(metric, []) for c in curves]
-                _band(ax, np.arange(max(len(r) for r in rows)), rows, algo)
+                band(ax, np.arange(max(len(r) for r in rows)), rows, algo)
     for ax in axes:
         ax.legend()
-    return _save(fig, path)
+    return save_figure(fig, path)
 
 
 def plot_streaming(path: Path, meta: dict[str, Any], runs: list[dict[str, Any]]) -> Path | None:
     """Final models with full memory against each ``--stream-window``: ICL curves (trial envs) or bars."""
-    entries = [(r, e) for algo in meta["algos"] for r in _done(runs, algo) for e in r.get("streaming", []) if "error" not in e]
+    finished = [r for algo in meta["algos"] for r in done_runs(runs, algo)]
+    entries = [(r, e) for r in finished for e in r.get("streaming", []) if "error" not in e]
     if not entries:
         return None
-    plt = _pyplot()
+    plt = pyplot()
     windows = sorted({e["window"] for _, e in entries})
     algos = [a for a in meta["algos"] if any(r["algo"] == a for r, _ in entries)]
     metrics = _icl_metrics([e.get("icl") or {} for _, e in entries])
     if metrics:  # trial env: ICL curves per algo and window, full memory dashed
         fig, axes = _icl_axes(plt, metrics, f"{meta['env']}: streaming evaluation (KV window T)")
         for algo in algos:
-            done = _done(runs, algo)
-            settings = [("full", [_common_episodes(r["evaluations"][-1].get("icl") or {}) for r in done])]
+            done = done_runs(runs, algo)
+            settings = [("full", [common_episodes(r["evaluations"][-1].get("icl") or {}) for r in done])]
             for window in windows:
                 curves = [
-                    _common_episodes(e.get("icl") or {})
+                    common_episodes(e.get("icl") or {})
                     for r in done
                     for e in r["streaming"]
                     if e["window"] == window and "error" not in e
@@ -151,7 +160,7 @@ def plot_streaming(path: Path, meta: dict[str, Any], runs: list[dict[str, Any]])
                 for ax, metric in zip(axes, metrics, strict=True):
                     rows = [c.get(metric, []) for c in curves if c.get(metric)]
                     if rows:
-                        _band(ax, np.arange(max(len(r) for r in rows)), rows, f"{algo} {label}")
+                        band(ax, np.arange(max(len(r) for r in rows)), rows, f"{algo} {label}")
         for ax in axes:
             ax.legend(fontsize=7)
     else:  # bars: eval return with full memory and with each window
@@ -162,7 +171,7 @@ def plot_streaming(path: Path, meta: dict[str, Any], runs: list[dict[str, Any]])
             means, stds = [], []
             for algo in algos:
                 if label == "full":
-                    values = [r["evaluations"][-1]["return_mean"] for r in _done(runs, algo)]
+                    values = [r["evaluations"][-1]["return_mean"] for r in done_runs(runs, algo)]
                 else:
                     window = windows[j - 1]
                     values = [e["return_mean"] for r, e in entries if r["algo"] == algo and e["window"] == window]
@@ -173,13 +182,20 @@ def plot_streaming(path: Path, meta: dict[str, Any], runs: list[dict[str, Any]])
         ax.set_ylabel("eval return of the final model")
         ax.legend()
         ax.set_title(f"{meta['env']}: streaming evaluation (KV window T)")
-    return _save(fig, path)
+    return save_figure(fig, path)
 
 
-def _save(fig: Any, path: Path) -> Path:
+def save_figure(fig: Any, path: Path) -> Path:
+    """
+    Write ``fig`` as a PNG and close it.
+
+    :param fig: The matplotlib figure.
+    :param path: The file.
+    :return: ``path``.
+    """
     fig.tight_layout()
     fig.savefig(path, dpi=110)
-    _pyplot().close(fig)
+    pyplot().close(fig)
     return path
 
 
