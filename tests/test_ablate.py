@@ -57,6 +57,9 @@ def test_ac_tbtt_is_reported_on_the_second_half_of_the_budget():
     shifted = ablate.on_budget_axis(runs, 64)
     assert shifted[0]["evaluations"][0]["env_steps"] == 48 and shifted[0]["starts_at_env_steps"] == 32
     assert shifted[1] is runs[1] and runs[0]["evaluations"][0]["env_steps"] == 16  # stored records unchanged
+    # With its source run at hand, the shift is the steps that run trained (whole rollouts, past half the budget).
+    source = {"algo": "fct_pretrain", "seed": 0, "status": "done", "env_steps": 40, "evaluations": []}
+    assert ablate.on_budget_axis([*runs, source], 64)[0]["evaluations"][0]["env_steps"] == 56
 
 
 def test_a_variant_the_entry_cannot_take_is_skipped_with_the_reason(tmp_path):

@@ -88,13 +88,19 @@ def on_budget_axis(runs: list[dict[str, Any]], timesteps: int) -> list[dict[str,
     model (``starts_at``) is shifted by the steps its source trained, so ``ac_tbtt`` lies on the second half.
 
     :param runs: Training records (as ``results.json`` stores them: each run's own env-steps).
-    :param timesteps: The ablation's env-steps per full-budget run.
+    :param timesteps: The ablation's env-steps per full-budget run; the shift when the source run of the same
+        seed is not among ``runs`` is its share of this.
     :return: Copies where shifted, the same records elsewhere.
     """
+    trained = {(r["algo"], r["seed"]): r.get("env_steps") for r in runs if r.get("status") == "done"}
     shifted = []
     for run in runs:
         variant = VARIANTS.get(run["algo"])
-        offset = round(variant.starts_at * timesteps) if variant is not None else 0
+        offset = 0
+        if variant is not None and variant.starts_at:
+            # whole rollouts: the source trains a little past its share of the budget
+            source_steps = trained.get((variant.init_from, run["seed"]))
+            offset = int(source_steps) if source_steps else round(variant.starts_at * timesteps)
         if offset and run.get("evaluations"):
             evaluations = [{**e, "env_steps": e["env_steps"] + offset} for e in run["evaluations"]]
             run = {**run, "evaluations": evaluations, "starts_at_env_steps": offset}

@@ -38,21 +38,33 @@ def plot_learning_curves(out: Path, meta: dict[str, Any], runs: list[dict[str, A
     return written
 
 
-def _posthoc_mean(records: list[dict[str, Any]], variant: str, kind: str, **setting: Any) -> tuple[float, float] | None:
+def _per_episode(result: dict[str, Any]) -> float | None:
+    # A trial's return over its mean number of episodes (icl's n_trials counts the trials reaching each index).
+    reached = (result.get("icl") or {}).get("n_trials") or []
+    if not reached or not reached[0] or result.get("return_mean") is None:
+        return None
+    return result["return_mean"] * reached[0] / sum(reached)
+
+
+def _posthoc_mean(
+    records: list[dict[str, Any]], variant: str, kind: str, per_episode: bool = False, **setting: Any
+) -> tuple[float, float] | None:
     values = [
-        e["return_mean"]
+        _per_episode(e) if per_episode else e["return_mean"]
         for r in records
         if r["algo"] == variant and r.get("kind") == kind and r["status"] == "done"
         for e in r["results"]
         if "return_mean" in e and all(e.get(k) == v for k, v in setting.items())
     ]
+    values = [v for v in values if v is not None]
     return (float(np.mean(values)), float(np.std(values))) if values else None
 
 
 def plot_streaming(path: Path, meta: dict[str, Any], posthoc: list[dict[str, Any]]) -> Path | None:
     """
     ``streaming.png``: return of the final models against the eval trial length, with full memory (dashed) and
-    with the streaming budget; beside it, the return by episode index at the longest trial length (trial envs).
+    with each streaming budget; beside it, the return by episode index at the longest trial length (trial envs).
+    On trial envs the left panel shows the return per episode, so that trials of every length share one scale.
     """
     records = [r for r in posthoc if r.get("kind") == "stream" and r["status"] == "done"]
     if not records:
@@ -62,10 +74,11 @@ def plot_streaming(path: Path, meta: dict[str, Any], posthoc: list[dict[str, Any
     settings = [e for e in records[0]["settings"]]
     lengths = sorted({s["trial_steps"] for s in settings if s["trial_steps"] is not None}) or [None]
     windows = list(dict.fromkeys(s["window"] for s in settings))
+    per_episode = all(_per_episode(e) is not None for r in records for e in r["results"] if "error" not in e)
     for name in CLAIMS["streaming"].variants:
         variant = meta["aliases"].get(name)
         for window in windows:
-            points = [_posthoc_mean(records, variant, "stream", trial_steps=n, window=window) for n in lengths]
+            points = [_posthoc_mean(records, variant, "stream", per_episode, trial_steps=n, window=window) for n in lengths]
             x = np.arange(len(lengths))
             y = np.array([np.nan if p is None else p[0] for p in points])
             label = f"{name} {'full memory' if window is None else f'T={window}'}"
@@ -82,7 +95,7 @@ def plot_streaming(path: Path, meta: dict[str, Any], posthoc: list[dict[str, Any
                 compare_plots.band(axes[1], np.arange(max(len(c) for c in icl)), icl, label)
     axes[0].set_xticks(np.arange(len(lengths)), ["training" if n is None else str(n) for n in lengths])
     axes[0].set_xlabel("eval trial length (steps)")
-    axes[0].set_ylabel("eval return of the final model")
+    axes[0].set_ylabel("eval return per episode" if per_episode else "eval return of the final model")
     axes[1].set_xlabel(f"episode index within the trial ({lengths[-1] or 'training'}-step trials)")
     axes[1].set_ylabel("episode return")
     for ax in axes:
