@@ -10,7 +10,7 @@ import pytest
 import torch as th
 
 import sb3_memo.memory.layers as layers_module
-import sb3_memo.memory.transformer as transformer_module
+import sb3_memo.memory.positions as positions_module
 from memory_reference import within_episode_steps
 from sb3_memo.memory import MemoConfig, MemoTransformer
 
@@ -25,13 +25,13 @@ def make(seed: int = 0, **kwargs) -> MemoTransformer:
 def record_rope_positions(monkeypatch) -> list[th.Tensor]:
     """Every ``(B, q)`` position tensor the model turns into RoPE tables, in call order."""
     calls: list[th.Tensor] = []
-    real = transformer_module.rope_angles
+    real = positions_module.rope_angles
 
     def recording(positions, *args):
         calls.append(positions.clone())
         return real(positions, *args)
 
-    monkeypatch.setattr(transformer_module, "rope_angles", recording)
+    monkeypatch.setattr(positions_module, "rope_angles", recording)
     return calls
 
 

@@ -17,11 +17,17 @@ positions are never re-indexed.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
+from typing import TYPE_CHECKING
 
 import torch as th
 
 from sb3_memo.memory.config import MemoConfig
+from sb3_memo.memory.positions import in_window
+
+if TYPE_CHECKING:
+    from sb3_memo.memory.execute import BlockKV
+    from sb3_memo.memory.plan import Plan
 
 
 class MemoState:
@@ -153,7 +159,7 @@ class MemoState:
         written = self.mem_written[:, None]
         # The newest token with g % cap == slot, among the mem_len held ones.
         g = written - 1 - th.remainder(written - 1 - slot, cap)
-        return th.where(g >= written - self.mem_len[:, None], g, th.full_like(g, -1))
+        return th.where(in_window(g, written, self.mem_len[:, None]), g, th.full_like(g, -1))
 
     # ------------------------------------------------------------------ updates
     def reset(self, mask: th.Tensor) -> None:
@@ -283,3 +289,74 @@ class CacheKV:
         if self.rows is None:
             return cache_k[:, :, : self.attend_len].to(k.dtype), cache_v[:, :, : self.attend_len].to(v.dtype)
         return cache_k[self.rows, :, : self.attend_len].to(k.dtype), cache_v[self.rows, :, : self.attend_len].to(v.dtype)
+
+
+@th.no_grad()
+def state_from_plan(
+    config: MemoConfig,
+    plan: Plan,
+    memory_kv: Mapping[int, BlockKV],
+    state_segment: BlockKV | None,
+    segment_kv: Sequence[BlockKV],
+    dtype: th.dtype,
+) -> MemoState:
+    """
+    The acting state after the rows of a planned ``forward_trials`` call (rows sorted as planned).
+
+    :param config: The memory config.
+    :param plan: The call's plan (with ``plan.end``).
+    :param memory_kv: Keys and values of every memory block the run wrote.
+    :param state_segment: Keys and values of the continued state's in-progress segment (``None``: none read).
+    :param segment_kv: Per piece, the keys and values of its observations.
+    :param dtype: Cache dtype.
+    :return: The state.
+    """
+    end = plan.end
+    B, dev = len(end.n_segments), end.n_segments.device
+    new = MemoState.zeros(config, B, device=dev, dtype=dtype, max_steps=int(end.trial_step.max()) if B else 0)
+    if config.memory_budget is None and config.variant != "rmt":
+        new.grow_memory(int(end.mem_written.max()) if B > 0 else 0)
+    S, cap = new.seg_capacity, new.mem_capacity
+    for block in end.memory:  # blocks may hold only the leading rows (see pieces.Piece)
+        keys, kv = block.keys, memory_kv[block.id]
+        keep = keys.valid & in_window(keys.index, end.mem_written[: len(keys.valid), None], cap)
+        b_idx, m_idx = keep.nonzero(as_tuple=True)
+        slot = S + th.remainder(keys.index[b_idx, m_idx], cap)
+        for i in range(config.n_layers):
+            new.k[i][b_idx, :, slot] = kv.k[i][b_idx, :, m_idx].to(new.k.dtype)
+            new.v[i][b_idx, :, slot] = kv.v[i][b_idx, :, m_idx].to(new.v.dtype)
+        if new.slot_episode is not None and keys.episode is not None:
+            new.slot_episode[b_idx, slot] = keys.episode[b_idx, m_idx]
+    new.mem_written.copy_(end.mem_written)
+    new.mem_len.copy_(th.clamp(end.mem_written, max=cap))
+    new.n_segments.copy_(end.n_segments)
+    new.trial_step.copy_(end.trial_step)
+    if end.episode_step is not None:
+        new.episode_step.copy_(end.episode_step)
+    if end.episode is not None:
+        new.episode.copy_(end.episode)
+    if config.uses_summaries:
+        _pack_segments(new, plan, state_segment, segment_kv)
+    return new
+
+
+def _pack_segments(new: MemoState, plan: Plan, state_segment: BlockKV | None, segment_kv: Sequence[BlockKV]) -> None:
+    """Copy each row's in-progress segment KV (the continued state's and/or its last piece's) into the segment region."""
+    end = plan.end
+    for b in range(new.batch_size):
+        c = int(end.segment_piece[b])
+        if c == -2:  # closed: nothing in progress
+            continue
+        parts = []  # (kv, length)
+        if state_segment is not None and c in (-1, 0):
+            parts.append((state_segment, int(end.state_fill[b])))
+        if c >= 0:
+            parts.append((segment_kv[c], int(plan.pieces[c].lengths[b])))
+        if not parts:
+            continue
+        for i in range(new.k.shape[0]):
+            seg_k = th.cat([kv.k[i][b, :, :length] for kv, length in parts], dim=1)
+            seg_v = th.cat([kv.v[i][b, :, :length] for kv, length in parts], dim=1)
+            new.k[i, b, :, : seg_k.shape[1]] = seg_k
+            new.v[i, b, :, : seg_v.shape[1]] = seg_v
+        new.seg_len[b] = seg_k.shape[1]
