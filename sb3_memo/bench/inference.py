@@ -70,9 +70,8 @@ DEFAULT_STEPS: tuple[int, ...] = (1024, 4096, 8192, 16384, 32768)
 QUICK_ENVS: tuple[int, ...] = (1, 4)
 QUICK_STEPS: tuple[int, ...] = (1024, 4096)
 LSTM_HIDDEN = 256
-# One torch thread: the fastest whole run on the shared 2-core box it was measured on (docs/benchmarks.md). Two
-# threads step 16 envs up to 1.5x faster while the second core is idle, but collapse (up to 40x slower steps, 15x
-# slower prefill) whenever other work holds that core.
+# One torch thread: a second thread helps only while no other work holds the other core, and collapses when one
+# does (the measurements are in the docs' measurement log).
 DEFAULT_THREADS = 1
 # The paper's Table "GPU memory usage comparison" (ExtObjNav, end of 32k steps, GPU).
 PAPER_32K: dict[str, dict[str, float]] = {

@@ -35,9 +35,9 @@ class MemoConfig:
     :param seg_jitter: Segment-length randomisation for training: each ``forward_trials`` call in
         training mode draws one length uniformly in ``[(1 - seg_jitter) l_seg, (1 + seg_jitter) l_seg]``
         (MemoPPO draws once per update). Acting, eval mode and refresh always use ``l_seg``. ``0`` (the
-        default) turns it off: at ``0.2`` (the paper's, in :meth:`paper`) the long-recall probe of the docs'
-        learning page needed 1.3x to over 3.7x the updates, and the trained policy's log-probabilities
-        moved up to 0.4 nats from the acting policy's.
+        default) turns it off: with it the trained policy's segmentation differs from the acting one's, so
+        PPO's ratio starts away from 1, and a long-recall probe learned more slowly (the measurements are in
+        the docs' measurement log). ``0.2`` is the paper's, in :meth:`paper`.
     :param dropout: Dropout on attention weights and on both residual branches (training only).
     :param depth_dropout: Probability of skipping a whole block (both residual branches) for a
         training forward call, one draw per block per call. Kept blocks are rescaled by
