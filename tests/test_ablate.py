@@ -133,3 +133,19 @@ def test_the_streaming_row_evaluates_every_trial_length_with_each_budget():
     assert [(s["trial_steps"], s["window"]) for s in several] == [(800, None), (800, 32), (800, 64)]
     # Not a trial env: the training length only.
     assert [s["trial_steps"] for s in ablate.posthoc_settings("stream", config, None, [32], (1, 8))] == [None, None]
+
+
+def test_resume_keeps_the_runs_that_start_from_another_while_new_variants_train(conf_dir, tmp_path, capsys):
+    # The first phase (variants from scratch) rewrites results.json as its runs finish; the second phase
+    # (ac_tbtt, from fct_pretrain) must still keep its finished runs of the earlier invocation.
+    out = tmp_path / "out"
+    common = ["--seeds", "1", "--timesteps", "64", "--n-evals", "2", "--eval-episodes", "2", "--jobs", "1"]
+    common += ["--threads", "1", "--conf-dir", str(conf_dir), "--out", str(out)]
+    assert cli.main(["ablate", "--claims", "tbptt", *common]) == 0
+    first = {r["algo"]: r for r in json.loads((out / "results.json").read_text())["runs"]}
+    assert {"memo", "fct_pretrain", "ac_tbtt"} <= set(first) and first["ac_tbtt"]["status"] == "done"
+    capsys.readouterr()
+    assert cli.main(["ablate", "--claims", "tbptt", "rmt", *common, "--resume"]) == 0
+    again = {r["algo"]: r for r in json.loads((out / "results.json").read_text())["runs"]}
+    assert again["rmt"]["status"] == "done"  # the new variant trained in the first phase
+    assert again["ac_tbtt"] == first["ac_tbtt"]  # and the second phase's run was kept, not trained again

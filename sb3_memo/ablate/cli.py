@@ -31,7 +31,7 @@ from sb3_memo.compare import (
     attach_checkpoints,
     earlier_duration,
     failed_record,
-    finished_runs,
+    finished_in,
     machine_info,
     report_end,
     run_all,
@@ -95,12 +95,11 @@ def _read_earlier(out: Path) -> dict[str, Any]:
         return {}
 
 
-def _kept_runs(out: Path, earlier: dict[str, Any], meta: dict[str, Any], specs: list[RunSpec]) -> list[dict]:
+def _kept_runs(earlier: dict[str, Any], meta: dict[str, Any], specs: list[RunSpec]) -> list[dict]:
     # compare's rule (same env, budget, evaluation settings, --params; status done), and the same config entry.
-    if not earlier:
-        return []
+    # Read from the results of the start: the first phase rewrites results.json before the second decides.
     entries = {(s.label, s.seed): s.entry for s in specs}
-    return [r for r in finished_runs(out, meta) if entries.get((r["algo"], r["seed"]), {}) == r.get("entry")]
+    return [r for r in finished_in(earlier, meta) if entries.get((r["algo"], r["seed"]), {}) == r.get("entry")]
 
 
 def _train(
@@ -165,13 +164,13 @@ def _run_training(
 ) -> bool:
     # The variants that start from scratch, then those that start from one of them (ac_tbtt from fct_pretrain).
     first = run_specs(plan, out)
-    kept = _kept_runs(out, earlier, meta, first)
+    kept = _kept_runs(earlier, meta, first)
     runs, interrupted = _train(first, kept, args.jobs, args.resume, console, lambda rs: save(runs=rs))
     if not interrupted:
         init_paths = {(r["algo"], r["seed"]): _model_path(r, args.env) for r in runs if r["status"] == "done"}
         second = run_specs(plan, out, init_paths)
         if second:
-            kept = _kept_runs(out, earlier, meta, second)
+            kept = _kept_runs(earlier, meta, second)
             more, interrupted = _train(second, kept, args.jobs, args.resume, console, lambda rs: save(runs=[*runs, *rs]))
             runs = [*runs, *more]
     save(runs=runs)

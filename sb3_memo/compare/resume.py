@@ -147,6 +147,21 @@ def _same_comparison(out: Path, meta: dict[str, Any]) -> dict[str, Any] | None:
     return None if any(earlier.get(key) != meta.get(key) for key in RESUME_KEYS) else earlier
 
 
+def finished_in(earlier: dict[str, Any], meta: dict[str, Any]) -> list[dict[str, Any]]:
+    """
+    :func:`finished_runs` of an earlier ``results.json`` already read, e.g. at the start of an invocation that
+    rewrites the file before it has decided about every run.
+
+    :param earlier: The earlier comparison's ``results.json`` contents.
+    :param meta: This comparison's metadata.
+    :return: The kept run records.
+    """
+    if not earlier or any(earlier.get(key) != meta.get(key) for key in RESUME_KEYS):
+        return []
+    wanted = {(algo, seed) for algo in meta["algos"] for seed in range(meta["seeds"])}
+    return [r for r in earlier.get("runs", []) if r.get("status") == "done" and (r["algo"], r["seed"]) in wanted]
+
+
 def finished_runs(out: Path, meta: dict[str, Any]) -> list[dict[str, Any]]:
     """
     The finished runs of an earlier comparison in ``out`` that this one would repeat exactly.
@@ -160,10 +175,7 @@ def finished_runs(out: Path, meta: dict[str, Any]) -> list[dict[str, Any]]:
     :return: The kept run records.
     """
     earlier = _same_comparison(out, meta)
-    if earlier is None:
-        return []
-    wanted = {(algo, seed) for algo in meta["algos"] for seed in range(meta["seeds"])}
-    return [r for r in earlier.get("runs", []) if r.get("status") == "done" and (r["algo"], r["seed"]) in wanted]
+    return [] if earlier is None else finished_in(earlier, meta)
 
 
 def earlier_duration(out: Path, meta: dict[str, Any]) -> float:
