@@ -20,7 +20,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import resource
 import subprocess
 import sys
@@ -201,7 +200,9 @@ def run_train_memory_bench(settings: TrainMemorySettings, console: Any | None = 
             row["attended_vs_memo"] = row["attended_tokens"] / memo["attended_tokens"]
             if "train_peak_mb" in row and memo.get("train_peak_mb"):
                 row["peak_vs_memo"] = row["train_peak_mb"] / memo["train_peak_mb"]
-    meta = {**asdict(settings), "json_path": str(settings.json_path), "machine": _machine()}
+    from sb3_memo.bench.inference import machine_facts  # the one description of the machine
+
+    meta = {**asdict(settings), "json_path": str(settings.json_path), "machine": machine_facts()["description"]}
     meta["duration_s"] = time.perf_counter() - started
     results = {"meta": meta, "baseline": {str(k): v for k, v in baseline.items()}, "rows": rows}
     console.print(results_table(results))
@@ -240,12 +241,6 @@ def results_table(results: dict[str, Any]) -> Any:
             f"{row['attended_vs_memo']:.1f}x" if "attended_vs_memo" in row else "—",
         )
     return table
-
-
-def _machine() -> str:
-    return (
-        f"{os.cpu_count()}-core {platform.machine()} CPU ({platform.processor() or platform.machine()}), {platform.system()}"
-    )
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
