@@ -432,3 +432,22 @@ def reference_streams(
             inner = None if inner_start is None else inner_start[b, a:e]
             out[b, a:e] = reference_trial(ref, x[b, a:e], inner)
     return out
+
+
+def split_trials(x: th.Tensor, trial_start: th.Tensor, inner_start: th.Tensor):
+    """
+    Test input layout, not model code: each env's ``(B, T, d)`` stream cut at its trial starts into zero-padded
+    rows, one row per trial, as ``forward_trials`` takes them.
+
+    :return: ``rows``, their lengths, their inner-episode starts, and ``pieces``: ``(env, first step, end step)``.
+    """
+    pieces = []
+    for b in range(x.shape[0]):
+        cuts = [t for t in range(x.shape[1]) if trial_start[b, t]] + [x.shape[1]]
+        pieces += [(b, a, e) for a, e in itertools.pairwise(cuts)]
+    width = max(e - a for _, a, e in pieces)
+    rows = x.new_zeros(len(pieces), width, x.shape[-1])
+    inner = th.zeros(len(pieces), width, dtype=th.bool)
+    for i, (b, a, e) in enumerate(pieces):
+        rows[i, : e - a], inner[i, : e - a] = x[b, a:e], inner_start[b, a:e]
+    return rows, th.tensor([e - a for _, a, e in pieces]), inner, pieces

@@ -9,7 +9,6 @@ mask, rotation or memory rule moves the outputs by 1e-2 to 1.
 
 from __future__ import annotations
 
-import itertools
 
 import pytest
 import torch as th
@@ -77,19 +76,6 @@ def make_stream(B: int = 4, seed: int = 1):
     return x, trial_start, inner_start
 
 
-def split_trials(x: th.Tensor, trial_start: th.Tensor, inner_start: th.Tensor):
-    """One zero-padded row per trial; ``pieces`` are ``(env, first step, end step)``."""
-    pieces = []
-    for b in range(x.shape[0]):
-        cuts = [t for t in range(x.shape[1]) if trial_start[b, t]] + [x.shape[1]]
-        pieces += [(b, a, e) for a, e in itertools.pairwise(cuts)]
-    width = max(e - a for _, a, e in pieces)
-    rows, inner = x.new_zeros(len(pieces), width, D), th.zeros(len(pieces), width, dtype=th.bool)
-    for i, (b, a, e) in enumerate(pieces):
-        rows[i, : e - a], inner[i, : e - a] = x[b, a:e], inner_start[b, a:e]
-    return rows, th.tensor([e - a for _, a, e in pieces]), inner, pieces
-
-
 @pytest.fixture(autouse=True, scope="module")
 def one_thread():
     """Tiny tensors: several threads only contend (on a busy 2-core machine, 8x slower); restored afterwards."""
@@ -136,7 +122,7 @@ def test_acting_path_matches_the_independent_reference(name):
 def test_training_path_matches_the_independent_reference(name):
     model = make_model(**CASES[name])
     x, trial_start, inner_start = make_stream()
-    rows, lengths, inner, pieces = split_trials(x, trial_start, inner_start)
+    rows, lengths, inner, pieces = ir.split_trials(x, trial_start, inner_start)
     assert len(set(lengths.tolist())) >= 5 and 1 in lengths.tolist()  # ragged rows, a one-step trial
     trained, _ = model.forward_trials(rows, lengths, inner_episode_starts=inner)  # with autograd, as in training
     expected = reference_outputs(name)

@@ -5,11 +5,11 @@ give the same outputs, for every variant, with ragged trial resets and segment c
 
 from __future__ import annotations
 
-import itertools
 
 import pytest
 import torch as th
 
+from independent_reference import split_trials
 from memory_reference import reference
 from sb3_memo.memory import MemoConfig, MemoTransformer
 
@@ -61,20 +61,6 @@ def make_stream(B: int = 3, seed: int = 1):
     trial_start[0, 31] = True
     inner_start = th.rand(B, T, generator=g) < 0.15
     return x, trial_start, inner_start
-
-
-def split_trials(x: th.Tensor, trial_start: th.Tensor, inner_start: th.Tensor):
-    """Cut each env's stream at its trial starts into padded rows, one row per trial."""
-    pieces = []
-    for b in range(x.shape[0]):
-        cuts = [t for t in range(x.shape[1]) if trial_start[b, t]] + [x.shape[1]]
-        pieces += [(b, a, e) for a, e in itertools.pairwise(cuts)]
-    width = max(e - a for _, a, e in pieces)
-    rows = x.new_zeros(len(pieces), width, x.shape[-1])
-    inner = th.zeros(len(pieces), width, dtype=th.bool)
-    for i, (b, a, e) in enumerate(pieces):
-        rows[i, : e - a], inner[i, : e - a] = x[b, a:e], inner_start[b, a:e]
-    return rows, th.tensor([e - a for _, a, e in pieces]), inner, pieces
 
 
 def act(model: MemoTransformer, x, trial_start, inner_start):

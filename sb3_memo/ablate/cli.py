@@ -23,6 +23,7 @@ from sb3_memo.ablate.claims import CLAIMS, VARIANTS
 from sb3_memo.ablate.evaluate import TRIAL_MULTIPLES, eval_specs, evaluate_final, kept_evaluations
 from sb3_memo.ablate.plan import DEFAULT_ENV, AblateError, AblationPlan, memory_config, plan_ablation, run_specs, write_configs
 from sb3_memo.ablate.report import claim_metrics, claims_table, write_outputs
+from sb3_memo.compare.cli import set_output_folder
 from sb3_memo.compare import (
     DEFAULT_THRESHOLDS,
     QUICK_FRACTION,
@@ -227,16 +228,11 @@ def main(args: argparse.Namespace) -> int:
     :param args: Parsed options.
     :return: Exit status: 0, 1 if a run failed, 2 for bad input, 130 if interrupted.
     """
-    from huggingface_sb3 import EnvironmentName
     from rich.console import Console
 
     console = Console() if sys.stdout.isatty() else Console(width=160)
-    if args.resume and args.out is None:
-        print("sb3-memo ablate: error: --resume needs --out, the folder of the ablation to resume", file=sys.stderr)
+    if not set_output_folder(args, "ablate", "ablation"):
         return 2
-    if args.out is None:
-        stamp = dt.datetime.now().strftime("%Y%m%d-%H%M%S")
-        args.out = str(Path("runs") / "ablate" / f"{EnvironmentName(args.env)}-{stamp}")
     try:
         plan = plan_ablation(args)
     except AblateError as error:

@@ -90,6 +90,26 @@ def _announce_defaults(console: Any, specs: list[RunSpec], algos: Sequence[str],
     return defaulted
 
 
+def set_output_folder(args: argparse.Namespace, command: str, what: str) -> bool:
+    """
+    Default ``args.out`` to ``runs/<command>/<env>-<time>``; ``--resume`` needs it given.
+
+    :param args: Parsed options of ``sb3-memo compare`` or ``sb3-memo ablate`` (``out``, ``env``, ``resume``).
+    :param command: The subcommand, for the folder and the error.
+    :param what: What the folder holds, for the error ("comparison").
+    :return: ``False`` (after printing the error) when ``--resume`` has no ``--out``.
+    """
+    from huggingface_sb3 import EnvironmentName
+
+    if getattr(args, "resume", False) and args.out is None:
+        print(f"sb3-memo {command}: error: --resume needs --out, the folder of the {what} to resume", file=sys.stderr)
+        return False
+    if args.out is None:
+        stamp = dt.datetime.now().strftime("%Y%m%d-%H%M%S")
+        args.out = str(Path("runs") / command / f"{EnvironmentName(args.env)}-{stamp}")
+    return True
+
+
 def main(args: argparse.Namespace) -> int:
     """
     Run ``sb3-memo compare``.
@@ -97,18 +117,13 @@ def main(args: argparse.Namespace) -> int:
     :param args: Parsed options.
     :return: Exit status: 0, 1 if a run failed, 2 for bad input, 130 if interrupted.
     """
-    from huggingface_sb3 import EnvironmentName
     from rich.console import Console
 
     console = Console() if sys.stdout.isatty() else Console(width=160)
     if args.n_evals is None:
         args.n_evals = 2 if getattr(args, "smoke", False) else 4 if args.quick else 8
-    if getattr(args, "resume", False) and args.out is None:
-        print("sb3-memo compare: error: --resume needs --out, the folder of the comparison to resume", file=sys.stderr)
+    if not set_output_folder(args, "compare", "comparison"):
         return 2
-    if args.out is None:
-        stamp = dt.datetime.now().strftime("%Y%m%d-%H%M%S")
-        args.out = str(Path("runs") / "compare" / f"{EnvironmentName(args.env)}-{stamp}")
     try:
         specs = plan_runs(args)
     except CompareError as error:
