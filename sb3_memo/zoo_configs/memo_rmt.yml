@@ -116,7 +116,7 @@ sb3_memo/DarkKeyToDoorTrial-v0:
 sb3_memo/MultiGoalPointMazeTrial-v0:
   normalize: True
   n_envs: 4
-  n_timesteps: !!float 5e6
+  n_timesteps: !!float 2e6
   policy: 'MlpPolicy'
   n_steps: 2048
   batch_size: 2048
@@ -126,6 +126,5 @@ sb3_memo/MultiGoalPointMazeTrial-v0:
   ent_coef: 0.01
   learning_rate: !!float 3e-4
   clip_range: 0.2
-  train_prefix: state
   policy_kwargs: "dict(ortho_init=False, activation_fn=nn.ReLU, net_arch=dict(pi=[64], vf=[64]),
                        memory_kwargs=dict(variant='rmt', d_model=64, n_layers=2, n_heads=4, d_ff=128, l_seg=128, l_sum=16))"

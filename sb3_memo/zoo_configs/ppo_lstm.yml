@@ -129,7 +129,7 @@ sb3_memo/DarkKeyToDoorTrial-v0:
 sb3_memo/MultiGoalPointMazeTrial-v0:
   normalize: True
   n_envs: 4
-  n_timesteps: !!float 5e6
+  n_timesteps: !!float 2e6
   policy: 'MlpLstmPolicy'
   n_steps: 2048
   batch_size: 2048
