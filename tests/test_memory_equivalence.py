@@ -5,6 +5,7 @@ give the same outputs, for every variant, with ragged trial resets and segment c
 
 from __future__ import annotations
 
+import itertools
 
 import pytest
 import torch as th
@@ -117,13 +118,15 @@ def test_continuing_from_a_state_and_rebuilding_it(name):
             xs[b, : hi[b] - lo[b]], inner[b, : hi[b] - lo[b]] = x[b, lo[b] : hi[b]], inner_start[b, lo[b] : hi[b]]
         return xs, hi - lo, inner
 
-    x1, l1, i1 = rows_between(th.zeros(B, dtype=th.long), cut)
-    y1, s1 = model.forward_trials(x1, l1, inner_episode_starts=i1, return_state=True)
-    x2, l2, i2 = rows_between(cut, th.full((B,), T))
-    y2, s2 = model.forward_trials(x2, l2, state=s1, inner_episode_starts=i2, return_state=True)
-    for b in range(B):
-        th.testing.assert_close(y1[b, : l1[b]], acted[b, : cut[b]], atol=TOL, rtol=0)
-        th.testing.assert_close(y2[b, : l2[b]], acted[b, cut[b] :], atol=TOL, rtol=0)
+    # The middle call stays inside the segment in progress: the rebuilt state's segment is the continued state's
+    # tokens followed by the call's own.
+    cuts = [th.zeros(B, dtype=th.long), cut, cut + th.tensor([1, 2, 1]), th.full((B,), T)]
+    s2 = None
+    for lo, hi in itertools.pairwise(cuts):
+        xs, lens, inner = rows_between(lo, hi)
+        ys, s2 = model.forward_trials(xs, lens, state=s2, inner_episode_starts=inner, return_state=True)
+        for b in range(B):
+            th.testing.assert_close(ys[b, : lens[b]], acted[b, lo[b] : hi[b]], atol=TOL, rtol=0)
     for name_ in ("seg_len", "mem_len", "mem_written", "n_segments", "trial_step", "episode", "episode_step"):
         assert th.equal(getattr(s2, name_), getattr(acting_state, name_)), name_
     # The rebuilt state acts exactly like the one that stepped through the trial.

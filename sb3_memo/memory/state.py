@@ -343,20 +343,28 @@ def state_from_plan(
 def _pack_segments(new: MemoState, plan: Plan, state_segment: BlockKV | None, segment_kv: Sequence[BlockKV]) -> None:
     """Copy each row's in-progress segment KV (the continued state's and/or its last piece's) into the segment region."""
     end = plan.end
-    for b in range(new.batch_size):
-        c = int(end.segment_piece[b])
-        if c == -2:  # closed: nothing in progress
-            continue
-        parts = []  # (kv, length)
-        if state_segment is not None and c in (-1, 0):
-            parts.append((state_segment, int(end.state_fill[b])))
-        if c >= 0:
-            parts.append((segment_kv[c], int(plan.pieces[c].lengths[b])))
-        if not parts:
-            continue
-        for i in range(new.k.shape[0]):
-            seg_k = th.cat([kv.k[i][b, :, :length] for kv, length in parts], dim=1)
-            seg_v = th.cat([kv.v[i][b, :, :length] for kv, length in parts], dim=1)
-            new.k[i, b, :, : seg_k.shape[1]] = seg_k
-            new.v[i, b, :, : seg_v.shape[1]] = seg_v
-        new.seg_len[b] = seg_k.shape[1]
+    piece = end.segment_piece  # per row: the piece that ends its segment in progress (-1: the state's, -2: none)
+    fill = th.zeros_like(new.seg_len)
+    if state_segment is not None:  # the continued state's tokens come first, for rows still in that segment
+        fill = th.where((piece == -1) | (piece == 0), end.state_fill, 0)
+        _copy_tokens(new, state_segment, fill, th.zeros_like(fill))
+    length = fill.clone()
+    for c in sorted(set(piece[piece >= 0].tolist())):
+        kv = segment_kv[c]
+        b = kv.k[0].shape[0]  # a piece holds only its leading rows
+        take = th.where(piece[:b] == c, plan.pieces[c].lengths[:b], 0)
+        _copy_tokens(new, kv, take, fill[:b])
+        length[:b] += take
+    new.seg_len.copy_(length)
+
+
+def _copy_tokens(new: MemoState, kv: BlockKV, count: th.Tensor, offset: th.Tensor) -> None:
+    """Write the first ``count[r]`` tokens of ``kv``'s row ``r`` into ``new``'s segment slots from ``offset[r]``."""
+    width = kv.k[0].shape[2]
+    b_idx, t_idx = (th.arange(width, device=count.device) < count[:, None]).nonzero(as_tuple=True)
+    if len(b_idx) == 0:
+        return
+    slot = offset[b_idx] + t_idx
+    for i in range(new.k.shape[0]):
+        new.k[i][b_idx, :, slot] = kv.k[i][b_idx, :, t_idx].to(new.k.dtype)
+        new.v[i][b_idx, :, slot] = kv.v[i][b_idx, :, t_idx].to(new.v.dtype)
