@@ -589,7 +589,7 @@ class MemoPPO(RecurrentPPO):
                 self._recompute_old_policy()
                 if stale:
                     buffer.recompute_returns_and_advantage()
-        grad_norms: dict[str, list[float]] = {}
+        grad_norms: dict[str, list[th.Tensor]] = {}
         hook = self.policy.optimizer.register_step_pre_hook(lambda *_: self._note_grad_norms(grad_norms))
         try:
             super().train()
@@ -597,7 +597,7 @@ class MemoPPO(RecurrentPPO):
             hook.remove()
             self.policy.release_segment_lengths()
         for group, norms in grad_norms.items():
-            self.logger.record(f"train/grad_norm/{group}", float(np.mean(norms)))
+            self.logger.record(f"train/grad_norm/{group}", th.stack(norms).mean().item())
 
     def _note_grad_norms(self, grad_norms: dict[str, list[float]]) -> None:
         """
@@ -608,9 +608,8 @@ class MemoPPO(RecurrentPPO):
         """
         for name, module in self.policy.named_children():
             grads = [p.grad for p in module.parameters() if p.grad is not None]
-            if grads:
-                norm = th.linalg.vector_norm(th.stack([th.linalg.vector_norm(g) for g in grads])).item()
-                grad_norms.setdefault(name, []).append(norm)
+            if grads:  # kept as tensors: one read at the end of the update, not one per step
+                grad_norms.setdefault(name, []).append(th.nn.utils.get_total_norm(grads).detach())
 
     @property
     def window_segments(self) -> int:
