@@ -446,24 +446,6 @@ def test_a_remainder_of_one_transition_is_not_its_own_minibatch():
     assert sum(sizes) == 33 and min(sizes) > 1
 
 
-def test_epochs_visit_the_rollouts_minibatches_in_new_orders():
-    """The packing is drawn once per rollout; each epoch reuses its minibatches (and plans), in a shuffled order."""
-    env = make_vec_env("CartPole-v1", n_envs=4, seed=0)
-    model = MemoPPO("MlpPolicy", env, n_steps=32, batch_size=16, n_epochs=2, seed=0, policy_kwargs=tiny_kwargs())
-    model.learn(128)
-    buffer = model.rollout_buffer
-
-    def steps(batch) -> frozenset:
-        return frozenset(zip(batch.actions.flatten().tolist(), batch.advantages.flatten().tolist(), strict=True))
-
-    epochs = [list(buffer.get(model.batch_size)) for _ in range(6)]
-    assert len(epochs[0]) >= 4
-    assert all({id(b) for b in epoch} == {id(b) for b in epochs[0]} for epoch in epochs)  # built once, reused
-    assert len({tuple(id(b) for b in epoch) for epoch in epochs}) > 1  # visited in different orders
-    transitions = sum(len(b.actions) for b in epochs[0])
-    assert transitions == 4 * 32 == len(set().union(*(steps(b) for b in epochs[0])))  # every step exactly once
-
-
 # ---------------------------------------------------------------------- predict() guards
 def test_predict_advances_every_memory_core():
     """With a critic core of its own, predict() advances both cores: the state stays one trial."""

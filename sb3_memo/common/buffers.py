@@ -197,7 +197,6 @@ class TrialRowsMixin:
         #: ``prefix="state"``: the acting state before each rollout step where a row may start, by step.
         self.row_start_states: dict[int, ActorCriticStates] = {}
         self._samples: dict[tuple[int, ...], MemoRolloutBufferSamples] = {}
-        self._packing: tuple[tuple, list[tuple[int, ...]]] | None = None  # (spans and batch size, minibatches)
         self.window_starts, self.window_states = np.zeros(self.n_envs, dtype=np.int64), None
         #: ``(n_steps, n_envs)``: 1 where the step ended an inner episode (also where the trial ended with it).
         self.inner_episode_ends = np.zeros((self.buffer_size, self.n_envs), dtype=np.float32)
@@ -364,23 +363,17 @@ class TrialRowsMixin:
         """
         The rollout's minibatches, each of about ``batch_size`` loss transitions packed as rows of trial pieces.
 
-        The rows are packed into minibatches once per rollout (at random); each call (epoch) visits those
-        minibatches in a new random order. As RecurrentPPO's minibatches, which keep each env's sequences in
-        order and only move where the cut falls, a minibatch's rows change little from epoch to epoch; here they
-        do not change, so each minibatch, and the plan of its forward pass, is built once per rollout: rows do
-        not depend on the weights.
+        A minibatch of the same rows as one of the previous call (always, when one minibatch holds the whole
+        rollout) is reused, not rebuilt: rows do not depend on the weights.
 
         :param batch_size: Loss transitions per minibatch (default: the whole rollout).
         """
         spans = self._checked_loss_spans()
         batch_size = batch_size or sum(s.end - s.start for s in spans)
-        key = (tuple((s.env, s.start, s.end, s.trial_start) for s in spans), batch_size)
-        if self._packing is None or self._packing[0] != key:
-            self._packing = (key, self._pack(spans, batch_size))
-        groups = self._packing[1]
+        # Rows do not depend on the weights: a minibatch that recurs in the next epoch (always, when one
+        # minibatch holds the whole rollout) is reused instead of rebuilt. Only the last epoch's are kept.
         previous, self._samples = self._samples, {}
-        for k in np.random.permutation(len(groups)):
-            group = groups[k]
+        for group in self._pack(spans, batch_size):
             samples = previous.get(group)
             if samples is None:
                 samples = self._get_samples([spans[i] for i in group])
