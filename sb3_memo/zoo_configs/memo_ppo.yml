@@ -163,7 +163,10 @@ sb3_memo/DarkKeyToDoorTrial-v0:
                        memory_kwargs=dict(variant='memo', d_model=64, n_layers=2, n_heads=4, d_ff=128, l_seg=64, l_sum=8))"
 
 # Multi-goal PointMaze in 2000-step trials (the paper's ExtObjNav at CPU scale). Not tuned yet; l_seg 128,
-# l_sum 16 (8x compression), rows of up to 2048 steps. Budget 5e6 steps (estimate); speed not measured.
+# l_sum 16 (8x compression), rows of up to 2048 steps, the default recipe. `sb3-memo compare --algos memo_ppo ppo
+# --seeds 1 --conf-dir benchmarks/memoryless_baseline` (2M, 2026-12-16): final trial return 11.6 (best 16.0 at 1M),
+# success 0.31, SPL 0.25 per episode; memoryless PPO 9.7, 0.31, 0.26. No in-context gain yet (success by episode
+# 0.30, 0.25, 0.40, 0.35). 4104 s (513 env-steps/s, with 1-3 other runs on the 2 cores).
 sb3_memo/MultiGoalPointMazeTrial-v0:
   normalize: True
   n_envs: 4

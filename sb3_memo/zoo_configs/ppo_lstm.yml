@@ -125,7 +125,8 @@ sb3_memo/DarkKeyToDoorTrial-v0:
                        net_arch=dict(pi=[64], vf=[64]))"
 
 # Multi-goal PointMaze in 2000-step trials (medium maze, 3 objects; the paper's ExtObjNav at CPU scale).
-# Not tuned yet; n_steps = batch_size = 2048 >= the trial, 4 envs. Budget 5e6 steps (estimate); speed not measured.
+# Not tuned yet; n_steps = batch_size = 2048 >= the trial, 4 envs. Budget 2e6 steps, as memo_ppo.yml's entry (not
+# run here).
 sb3_memo/MultiGoalPointMazeTrial-v0:
   normalize: True
   n_envs: 4

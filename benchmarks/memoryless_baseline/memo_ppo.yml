@@ -1,0 +1,1 @@
+../../sb3_memo/zoo_configs/memo_ppo.yml

@@ -1,0 +1,17 @@
+# Memoryless PPO with the PPO settings and MLP heads of memo_ppo.yml's PointMaze trial entry, for
+# `sb3-memo compare --env sb3_memo/MultiGoalPointMazeTrial-v0 --algos memo_ppo ppo --conf-dir benchmarks/memoryless_baseline`
+# (memo_ppo.yml here is a link to the bundled file).
+sb3_memo/MultiGoalPointMazeTrial-v0:
+  normalize: True
+  n_envs: 4
+  n_timesteps: !!float 2e6
+  policy: 'MlpPolicy'
+  n_steps: 2048
+  batch_size: 2048
+  gae_lambda: 0.95
+  gamma: 0.99
+  n_epochs: 10
+  ent_coef: 0.01
+  learning_rate: !!float 3e-4
+  clip_range: 0.2
+  policy_kwargs: "dict(ortho_init=False, activation_fn=nn.ReLU, net_arch=dict(pi=[64, 64], vf=[64, 64]))"
