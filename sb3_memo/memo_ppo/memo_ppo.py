@@ -599,7 +599,7 @@ class MemoPPO(RecurrentPPO):
         for group, norms in grad_norms.items():
             self.logger.record(f"train/grad_norm/{group}", th.stack(norms).mean().item())
 
-    def _note_grad_norms(self, grad_norms: dict[str, list[float]]) -> None:
+    def _note_grad_norms(self, grad_norms: dict[str, list[th.Tensor]]) -> None:
         """
         Before each optimizer step (so after SB3's ``max_grad_norm`` clipping), the gradient norm of each module.
 
