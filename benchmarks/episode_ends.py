@@ -3,8 +3,9 @@ How the final models of an ``sb3-memo compare`` folder end their episodes: lengt
 
 For each seed's final MemoPPO model (with its ``VecNormalize`` statistics, where the run had them), run
 deterministic episodes and print the episode lengths, each ending episode's step modulo ``l_seg`` (do episodes
-end right after a segment close?) and the first observation features at the end (normalised, as the policy saw
-them; for CartPole the first is the cart position, so ``|x|`` beyond the track tells a drift from a fallen pole).
+end right after a segment close?) and the first observation features at the end, in the env's units (for
+rl-zoo's CartPoleNoVel: cart position, masked velocity, pole angle, masked velocity; ``|x| > 2.4`` is a cart off
+the track, ``|angle| > 0.21`` a fallen pole).
 
     python benchmarks/episode_ends.py runs/compare/CartPoleNoVel-v1-... --episodes 30
 """
@@ -55,7 +56,10 @@ def main() -> None:
             n, start = n + 1, done
             if done[0]:
                 lengths.append(n)
-                ends.append([round(float(v), 2) for v in info[0]["terminal_observation"][: args.features]])
+                last = info[0]["terminal_observation"]
+                if isinstance(env, VecNormalize):  # back to the env's own units
+                    last = env.unnormalize_obs(last)
+                ends.append([round(float(v), 3) for v in last[: args.features]])
                 n = 0
         seed = path.split(os.sep)[-4]
         lengths_ = np.array(lengths)
@@ -63,7 +67,7 @@ def main() -> None:
         ended = lengths_[lengths_ < int(env.get_attr("spec")[0].max_episode_steps or 10**9)]
         phases = sorted((ended % l_seg).tolist())
         print(f"  phase in the segment (length mod l_seg={l_seg}) of the episodes that ended early: {phases}")
-        print(f"  first {args.features} observation features at each end: {ends}")
+        print(f"  first {args.features} observation features at each end (env units): {ends}")
 
 
 if __name__ == "__main__":

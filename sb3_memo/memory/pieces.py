@@ -131,7 +131,7 @@ class PlannedMemory:
 
     def visible(self, keys: Keys, rows: int, written: th.Tensor | None = None) -> th.Tensor:
         """Which of ``keys`` are held and in the window after ``written`` tokens (default: those so far)."""
-        if self.window is None:  # no window: skip the all-true test (this is on every piece's path)
+        if self.window is None:
             return keys.valid
         written = self.total[:rows] if written is None else written
         return keys.valid & in_window(keys.index, written[:, None], self.window)

@@ -94,17 +94,17 @@ def rope_tables(config: MemoConfig, positions: th.Tensor) -> tuple[th.Tensor, th
     return rope_angles(positions, config.head_dim, config.rope_base)
 
 
-def in_window(index: th.Tensor, written: th.Tensor, window: int | th.Tensor | None) -> th.Tensor:
+def in_window(index: th.Tensor, written: th.Tensor, window: int | th.Tensor) -> th.Tensor:
     """
     Whether memory token ``index`` is among the newest ``window`` of the ``written`` tokens so far.
 
+    Without a window every held token is visible: callers skip the test then (it is on every piece's path).
+
     :param index: Trial-global indices of memory tokens (fct: trial steps).
     :param written: How many were written, broadcastable against ``index``.
-    :param window: Tokens kept (``None``: all).
-    :return: Boolean, the broadcast shape (``index``'s shape when ``window`` is ``None``).
+    :param window: Tokens kept.
+    :return: Boolean, the broadcast shape.
     """
-    if window is None:
-        return th.ones_like(index, dtype=th.bool)
     return index >= written - window
 
 
