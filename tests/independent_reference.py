@@ -10,7 +10,7 @@ config values, and re-implements everything else in plain torch, in float64:
 - RoPE from the rotation formula, with the pairing as a parameter: ``"half"`` (dimension ``i`` with ``i + hd/2``,
   the rotate-half / GPT-NeoX / LLaMA-HF layout the model uses) or ``"interleaved"`` (``2i`` with ``2i+1``,
   RoFormer's), with frequencies ``base^(-2i/hd)``;
-- multi-head attention with an explicit boolean mask, pre-norm residual blocks and the final norm;
+- multi-head attention with an explicit boolean mask, pre-norm residual blocks (or GTrXL's gates) and the final norm;
 - the memory semantics, written from the paper and the design's position table, step by step from a fresh
   memory for every trial:
 
@@ -61,6 +61,8 @@ class LayerWeights:
     gate: th.Tensor | None  # (d_ff, d) for the gated MLP
     down: th.Tensor  # (d, d_ff)
     sink: th.Tensor | None = None  # (H, hd) attention-sink key (fct_positions="paper")
+    attn_gate: dict[str, th.Tensor] | None = None  # residual="gru": GTrXL gate weights w, u, u_g, bias
+    mlp_gate: dict[str, th.Tensor] | None = None
 
 
 @dataclass
@@ -106,6 +108,8 @@ class ReferenceModel:
                     gate=sd.get(p + "mlp.gate.weight"),
                     down=sd[p + "mlp.down.weight"],
                     sink=sd["attention_sink"][i] if "attention_sink" in sd else None,
+                    attn_gate=_gate_weights(sd, p + "attn_gate."),
+                    mlp_gate=_gate_weights(sd, p + "mlp_gate."),
                 )
             )
         return cls(
@@ -185,6 +189,27 @@ def attention(q: th.Tensor, k: th.Tensor, v: th.Tensor, mask: th.Tensor) -> th.T
     return th.softmax(scores, dim=-1) @ v
 
 
+def _gate_weights(sd: dict[str, th.Tensor], prefix: str) -> dict[str, th.Tensor] | None:
+    if prefix + "bias" not in sd:
+        return None
+    return {name: sd[prefix + name + (".weight" if name != "bias" else "")] for name in ("w", "u", "u_g", "bias")}
+
+
+def gru_gate(x: th.Tensor, y: th.Tensor, g: dict[str, th.Tensor]) -> th.Tensor:
+    """GTrXL's gate, from its equations: r, z, h, then ``(1 - z) x + z h``."""
+    d = x.shape[-1]
+    w_r, w_z, w_g = g["w"][:d], g["w"][d : 2 * d], g["w"][2 * d :]
+    u_r, u_z = g["u"][:d], g["u"][d:]
+    r = th.sigmoid(y @ w_r.T + x @ u_r.T)
+    z = th.sigmoid(y @ w_z.T + x @ u_z.T - g["bias"])
+    h = th.tanh(y @ w_g.T + (r * x) @ g["u_g"].T)
+    return (1 - z) * x + z * h
+
+
+def _residual(x: th.Tensor, y: th.Tensor, gate: dict[str, th.Tensor] | None) -> th.Tensor:
+    return x + y if gate is None else gru_gate(x, th.clamp(y, min=0), gate)
+
+
 def mlp(x: th.Tensor, lw: LayerWeights) -> th.Tensor:
     if lw.gate is not None:
         return (gelu_tanh(x @ lw.gate.T) * (x @ lw.up.T)) @ lw.down.T
@@ -217,8 +242,8 @@ def block(
     v = heads(lw.wv)
     keys, values = (k, v) if prefix is None else (th.cat([prefix[0], k], 1), th.cat([prefix[1], v], 1))
     y = attention(q, keys, values, mask).transpose(0, 1).reshape(T, H * hd)
-    x = x + y @ lw.wo.T
-    x = x + mlp(rms_norm(x, lw.mlp_norm, ref.norm_eps), lw)
+    x = _residual(x, y @ lw.wo.T, lw.attn_gate)
+    x = _residual(x, mlp(rms_norm(x, lw.mlp_norm, ref.norm_eps), lw), lw.mlp_gate)
     return x, (k, v)
 
 

@@ -104,6 +104,7 @@ def test_dropout_and_depth_dropout_only_in_training():
         (dict(stream_window=4), "stream_window"),
         (dict(variant="memo", inter_episode_attention=False), "variant='fct'"),
         (dict(mlp="relu"), "Unknown mlp"),
+        (dict(residual="gated"), "Unknown residual"),
         (dict(tbptt_segments=0), "tbptt_segments"),
         (dict(variant="memo", fct_positions="paper", max_episode_steps=8), "variant='fct'"),
         (dict(variant="fct", direct_kv=True), "direct_kv"),

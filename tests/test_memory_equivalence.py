@@ -20,6 +20,8 @@ L_SEG, L_SUM, T = 5, 3, 37  # 37 steps span 7 segments; l_seg does not divide T
 VARIANTS = {
     "memo": dict(variant="memo"),
     "memo-gated": dict(variant="memo", mlp="gated"),
+    "memo-gru": dict(variant="memo", residual="gru"),
+    "rmt-gru-direct-kv": dict(variant="rmt", residual="gru", direct_kv=True),
     "rmt": dict(variant="rmt"),
     "fct": dict(variant="fct"),
     "fct-no-iea": dict(variant="fct", inter_episode_attention=False),
@@ -99,6 +101,29 @@ def test_training_path_with_other_segment_length(name, seg_len):
     out, _ = model.forward_trials(x, lengths, segment_length=seg_len)
     for b in range(3):
         th.testing.assert_close(out[b, : lengths[b]], reference(model, x[b, : lengths[b]], seg_len=seg_len), atol=TOL, rtol=0)
+
+
+@pytest.mark.parametrize("name", ["memo", "rmt", "memo-direct-kv", "memo-gru"])
+def test_continuing_a_state_built_at_a_longer_segment_length(name):
+    """
+    A training forward under a randomised segment length ``s`` builds a state whose segment in progress is
+    longer than the acting layout's ``l_seg + l_sum`` slots (``train_prefix="no_grad"`` cuts rows there); the
+    rows continued from it still match the reference at ``s``.
+    """
+    model = make_model(**VARIANTS[name])
+    x, _, _ = make_stream()
+    s = 2 * L_SEG + 2  # segments of 12 observations; the state holds up to 11 of them, above 5 + 3 slots
+    cut = th.tensor([10, 23, 11])  # 10 and 11 into the first or second segment, 23 at 11 into the second
+    assert int((cut % s).max()) > L_SEG + L_SUM
+    width = int((T - cut).max())
+    head = x[:, : int(cut.max())]
+    tail = th.stack([th.cat([x[b, cut[b] :], x.new_zeros(width - (T - cut[b]), 16)]) for b in range(3)])
+    _, state = model.forward_trials(head, cut, segment_length=s, return_state=True)
+    assert state.seg_capacity > L_SEG + L_SUM
+    ys, _ = model.forward_trials(tail, T - cut, state=state, segment_length=s, state_segment_length=s)
+    for b in range(3):
+        expected = reference(model, x[b], seg_len=s)[cut[b] :]
+        th.testing.assert_close(ys[b, : T - cut[b]], expected, atol=TOL, rtol=0)
 
 
 @pytest.mark.parametrize("name", list(VARIANTS))

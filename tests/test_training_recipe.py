@@ -113,18 +113,22 @@ def test_fixed_segment_lengths_hold_until_released():
     assert policy.update_segment_lengths is None
 
 
-@pytest.mark.parametrize("prefix", ["window", "grad", "state"])
-def test_update_old_policy_is_the_update_segmentation(prefix):
+@pytest.mark.parametrize("prefix", ["window", "grad", "state", "no_grad"])
+@pytest.mark.parametrize("segment", [6, 9])
+def test_update_old_policy_is_the_update_segmentation(prefix, segment):
     """
     Under segment-length randomisation, the acting log-probs differ from the training path's; with
     old_policy="update" the recomputed old log-probs equal the training path's, epoch after epoch.
+
+    A segment of 9 is longer than the acting layout's ``l_seg + l_sum = 6`` slots: ``"no_grad"`` then builds
+    prefix states whose segment in progress holds more observations than an acting state can.
     """
     kwargs = dict(prefix_grad_segments=1) if prefix == "window" else {}
     model = make_model(prefix, seg_jitter=0.5, **kwargs)
     collect(model, 3)
     acting = model.rollout_buffer.log_probs.copy()
     model.policy.fix_segment_lengths()
-    model.policy.update_segment_lengths = [6]  # a training segmentation other than acting's l_seg=4
+    model.policy.update_segment_lengths = [segment]  # a training segmentation other than acting's l_seg=4
     model._recompute_old_policy()
     recomputed = model.rollout_buffer.log_probs
     assert np.abs(recomputed - acting).max() > 1e-4  # the segmentation matters for these weights
@@ -137,6 +141,26 @@ def test_update_old_policy_is_the_update_segmentation(prefix):
                 )
             th.testing.assert_close(log_prob, batch.old_log_prob, atol=TOL, rtol=0)
             th.testing.assert_close(values.flatten(), batch.old_values, atol=TOL, rtol=0)
+
+
+@pytest.mark.parametrize("segment", [4, 6, 9])
+def test_no_grad_prefix_changes_gradients_not_values(segment):
+    """
+    ``"no_grad"`` runs the rows' prefix without a graph and continues from the state it builds; the log-probs
+    and values are the full-gradient recipe's. With a segment of 9 that state's segment in progress is longer
+    than the acting layout's ``l_seg + l_sum = 6`` slots.
+    """
+    recomputed = []
+    for prefix in ("grad", "no_grad"):
+        model = make_model(prefix, seg_jitter=0.5)
+        collect(model, 3)
+        model.policy.fix_segment_lengths()
+        model.policy.update_segment_lengths = [segment]
+        model._recompute_old_policy()
+        recomputed.append((model.rollout_buffer.log_probs.copy(), model.rollout_buffer.values.copy()))
+    (grad_lp, grad_v), (no_grad_lp, no_grad_v) = recomputed
+    np.testing.assert_allclose(no_grad_lp, grad_lp, atol=TOL, rtol=0)
+    np.testing.assert_allclose(no_grad_v, grad_v, atol=TOL, rtol=0)
 
 
 def test_learn_logs_the_behaviour_gap_and_releases_the_segmentation():

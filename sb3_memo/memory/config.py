@@ -11,6 +11,7 @@ import numpy as np
 Variant = Literal["memo", "rmt", "fct"]
 VARIANTS: tuple[str, ...] = ("memo", "rmt", "fct")
 MLP_KINDS: tuple[str, ...] = ("gelu", "gated")
+RESIDUALS: tuple[str, ...] = ("add", "gru")
 FCT_POSITIONS: tuple[str, ...] = ("trial", "paper")
 
 
@@ -30,6 +31,8 @@ class MemoConfig:
     :param n_heads: Number of attention heads; ``d_model / n_heads`` must be even for RoPE.
     :param d_ff: Hidden width of the MLP.
     :param mlp: ``"gelu"`` (two linear layers) or ``"gated"`` (LLaMA-style ``down(gelu(gate(x)) * up(x))``).
+    :param residual: ``"add"`` (the paper's pre-norm residual sums) or ``"gru"`` (GTrXL's GRU-type gates in place
+        of both sums of every block, starting near the identity; ``12 d_model^2`` more parameters per block).
     :param l_seg: Segment length: a summary is written every ``l_seg`` steps (memo and rmt).
     :param l_sum: Number of summary tokens written at each segment close (memo and rmt).
     :param seg_jitter: Segment-length randomisation for training: each ``forward_trials`` call in
@@ -75,6 +78,7 @@ class MemoConfig:
     n_heads: int = 4
     d_ff: int = 256
     mlp: str = "gelu"
+    residual: str = "add"
     l_seg: int = 64
     l_sum: int = 8
     seg_jitter: float = 0.0
@@ -190,6 +194,8 @@ class MemoConfig:
             raise ValueError(f"Unknown memory variant {self.variant!r}: use one of {VARIANTS}.")
         if self.mlp not in MLP_KINDS:
             raise ValueError(f"Unknown mlp {self.mlp!r}: use one of {MLP_KINDS}.")
+        if self.residual not in RESIDUALS:
+            raise ValueError(f"Unknown residual {self.residual!r}: use one of {RESIDUALS}.")
         for name in ("d_model", "n_layers", "n_heads", "d_ff"):
             if int(getattr(self, name)) <= 0:
                 raise ValueError(f"{name} must be a positive integer, got {getattr(self, name)}.")

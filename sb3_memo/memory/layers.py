@@ -181,9 +181,42 @@ class MLP(nn.Module):
         return self.down(F.gelu(self.up(x), approximate="tanh"))
 
 
+class GRUGate(nn.Module):
+    """
+    GTrXL's GRU-type gate in place of a residual sum (Parisotto et al., 2020, "Stabilizing Transformers for
+    Reinforcement Learning"): ``r = sigmoid(W_r y + U_r x)``, ``z = sigmoid(W_z y + U_z x - b_g)``,
+    ``h = tanh(W_g y + U_g (r * x))``, output ``(1 - z) * x + z * h``.
+
+    ``b_g`` is learned and starts at ``gate_bias``: with ``z`` near 0 the block starts close to the identity,
+    which is what the gate is for.
+
+    :param d_model: Width of the residual stream.
+    :param gate_bias: Initial ``b_g``.
+    """
+
+    def __init__(self, d_model: int, gate_bias: float = 2.0) -> None:
+        super().__init__()
+        self.w = nn.Linear(d_model, 3 * d_model, bias=False)  # W_r, W_z, W_g on the branch output
+        self.u = nn.Linear(d_model, 2 * d_model, bias=False)  # U_r, U_z on the stream
+        self.u_g = nn.Linear(d_model, d_model, bias=False)
+        self.bias = nn.Parameter(th.full((d_model,), float(gate_bias)))
+
+    def forward(self, x: th.Tensor, y: th.Tensor) -> th.Tensor:
+        """Gate the branch output ``y`` into the stream ``x`` (both ``(..., d_model)``)."""
+        wr, wz, wg = self.w(y).chunk(3, dim=-1)
+        ur, uz = self.u(x).chunk(2, dim=-1)
+        r = th.sigmoid(wr + ur)
+        z = th.sigmoid(wz + uz - self.bias)
+        h = th.tanh(wg + self.u_g(r * x))
+        return x + z * (h - x)
+
+
 class Block(nn.Module):
     """
     Pre-norm transformer block: ``x + attn(norm(x))``, then ``x + mlp(norm(x))``.
+
+    With ``residual="gru"`` both sums are GTrXL gates instead, ``gate(x, relu(attn(norm(x))))`` and
+    ``gate(x, relu(mlp(norm(x))))`` (:class:`GRUGate`).
 
     :param config: The memory config.
     """
@@ -195,6 +228,9 @@ class Block(nn.Module):
         self.mlp_norm = RMSNorm(config.d_model, config.norm_eps)
         self.mlp = MLP(config)
         self.resid_dropout = nn.Dropout(config.dropout)
+        gated = config.residual == "gru"
+        self.attn_gate = GRUGate(config.d_model) if gated else None
+        self.mlp_gate = GRUGate(config.d_model) if gated else None
 
     def forward(
         self, x: th.Tensor, cos: th.Tensor, sin: th.Tensor, mask: th.Tensor, kv: KVSource, scale: float = 1.0
@@ -207,6 +243,10 @@ class Block(nn.Module):
         """
         # ``scale`` rescales the residual branches of a block kept under depth dropout.
         h = self.resid_dropout(self.attn(self.attn_norm(x), cos, sin, mask, kv))
-        x = x + (h if scale == 1.0 else scale * h)
+        x = self._merge(x, h if scale == 1.0 else scale * h, self.attn_gate)
         h = self.resid_dropout(self.mlp(self.mlp_norm(x)))
-        return x + (h if scale == 1.0 else scale * h)
+        return self._merge(x, h if scale == 1.0 else scale * h, self.mlp_gate)
+
+    @staticmethod
+    def _merge(x: th.Tensor, h: th.Tensor, gate: GRUGate | None) -> th.Tensor:
+        return x + h if gate is None else gate(x, F.relu(h))

@@ -45,6 +45,8 @@ class MemoState:
     :param counters: Per-env ``(B,)`` integer tensors: ``seg_len``, ``mem_len``, ``mem_written``,
         ``n_segments``, ``trial_step``, ``episode`` and ``episode_step``.
     :param slot_episode: ``(B, slots)`` inner-episode id per slot, only for the no-IEA baseline.
+    :param seg_capacity: Slots before the memory ring (default :meth:`seg_capacity_for`). A state built by a
+        training forward under a randomised segment length may hold a longer segment in progress than ``l_seg``.
     """
 
     COUNTERS: tuple[str, ...] = ("seg_len", "mem_len", "mem_written", "n_segments", "trial_step", "episode", "episode_step")
@@ -56,8 +58,10 @@ class MemoState:
         v: th.Tensor,
         counters: dict[str, th.Tensor],
         slot_episode: th.Tensor | None = None,
+        seg_capacity: int | None = None,
     ) -> None:
         self.config = config
+        self._seg_capacity = self.seg_capacity_for(config) if seg_capacity is None else int(seg_capacity)
         self.k, self.v = k, v
         # seg_len: obs tokens in the current segment; mem_len: memory tokens held;
         # mem_written: memory tokens written this trial (ring pointer, and fct's trial step);
@@ -97,6 +101,7 @@ class MemoState:
         device: th.device | str = "cpu",
         dtype: th.dtype = th.float32,
         max_steps: int | None = None,
+        seg_capacity: int | None = None,
     ) -> MemoState:
         """
         An empty state (every env at the start of a trial).
@@ -106,9 +111,11 @@ class MemoState:
         :param device: Device of the cache.
         :param dtype: Cache dtype (float32 by default).
         :param max_steps: Expected longest trial, to size the cache once; it grows if exceeded.
+        :param seg_capacity: Slots before the memory ring (default :meth:`seg_capacity_for`).
         :return: The state.
         """
-        slots = cls.seg_capacity_for(config) + cls.mem_capacity_for(config, max_steps)
+        seg_capacity = cls.seg_capacity_for(config) if seg_capacity is None else seg_capacity
+        slots = seg_capacity + cls.mem_capacity_for(config, max_steps)
         shape = (config.n_layers, batch_size, config.n_heads, slots, config.head_dim)
         counters = {name: th.zeros(batch_size, dtype=th.long, device=device) for name in cls.COUNTERS}
         slot_episode = None
@@ -120,6 +127,7 @@ class MemoState:
             th.zeros(shape, device=device, dtype=dtype),
             counters,
             slot_episode,
+            seg_capacity,
         )
 
     # ------------------------------------------------------------------ geometry
@@ -133,7 +141,7 @@ class MemoState:
 
     @property
     def seg_capacity(self) -> int:
-        return self.seg_capacity_for(self.config)
+        return self._seg_capacity
 
     @property
     def mem_capacity(self) -> int:
@@ -208,7 +216,8 @@ class MemoState:
         idx = th.as_tensor(indices, dtype=th.long, device=self.device)
         counters = {name: getattr(self, name)[idx].clone() for name in self.COUNTERS}
         slot_episode = None if self.slot_episode is None else self.slot_episode[idx].clone()
-        return MemoState(self.config, self.k[:, idx].clone(), self.v[:, idx].clone(), counters, slot_episode)
+        k, v = self.k[:, idx].clone(), self.v[:, idx].clone()
+        return MemoState(self.config, k, v, counters, slot_episode, self.seg_capacity)
 
     def assign(self, indices: Sequence[int] | th.Tensor, other: MemoState) -> None:
         """
@@ -217,6 +226,11 @@ class MemoState:
         :param indices: Env indices in this state.
         :param other: A state with ``len(indices)`` envs.
         """
+        if other.seg_capacity != self.seg_capacity:
+            raise ValueError(
+                f"Cannot assign a state with {other.seg_capacity} segment slots into one with {self.seg_capacity}: "
+                "states built under a randomised segment length only continue training forwards."
+            )
         idx = th.as_tensor(indices, dtype=th.long, device=self.device)
         capacity = max(self.mem_capacity, other.mem_capacity)
         self.grow_memory(capacity, exact=True)
@@ -236,13 +250,13 @@ class MemoState:
         """
         counters = {name: getattr(self, name).to(device) for name in self.COUNTERS}
         slot_episode = None if self.slot_episode is None else self.slot_episode.to(device)
-        return MemoState(self.config, self.k.to(device), self.v.to(device), counters, slot_episode)
+        return MemoState(self.config, self.k.to(device), self.v.to(device), counters, slot_episode, self.seg_capacity)
 
     def clone(self) -> MemoState:
         """A copy (the config is shared, as in :meth:`select`)."""
         counters = {name: getattr(self, name).clone() for name in self.COUNTERS}
         slot_episode = None if self.slot_episode is None else self.slot_episode.clone()
-        return MemoState(self.config, self.k.clone(), self.v.clone(), counters, slot_episode)
+        return MemoState(self.config, self.k.clone(), self.v.clone(), counters, slot_episode, self.seg_capacity)
 
     def __repr__(self) -> str:
         return (
@@ -313,7 +327,13 @@ def state_from_plan(
     """
     end = plan.end
     B, dev = len(end.n_segments), end.n_segments.device
-    new = MemoState.zeros(config, B, device=dev, dtype=dtype, max_steps=int(end.trial_step.max()) if B else 0)
+    seg_capacity = None
+    if config.uses_summaries and B > 0:
+        # Under a randomised segment length the segment in progress can be longer than l_seg + l_sum slots.
+        fill, _ = _segment_fills(plan, state_segment is not None)
+        seg_capacity = max(MemoState.seg_capacity_for(config), int(fill.max()))
+    max_steps = int(end.trial_step.max()) if B else 0
+    new = MemoState.zeros(config, B, device=dev, dtype=dtype, max_steps=max_steps, seg_capacity=seg_capacity)
     if config.memory_budget is None and config.variant != "rmt":
         new.grow_memory(int(end.mem_written.max()) if B > 0 else 0)
     S, cap = new.seg_capacity, new.mem_capacity
@@ -340,21 +360,31 @@ def state_from_plan(
     return new
 
 
-def _pack_segments(new: MemoState, plan: Plan, state_segment: BlockKV | None, segment_kv: Sequence[BlockKV]) -> None:
-    """Copy each row's in-progress segment KV (the continued state's and/or its last piece's) into the segment region."""
+def _segment_fills(plan: Plan, continues_state_segment: bool) -> tuple[th.Tensor, th.Tensor]:
+    """Per row: the in-progress segment's length after the call, and how many of its tokens come from the state."""
     end = plan.end
     piece = end.segment_piece  # per row: the piece that ends its segment in progress (-1: the state's, -2: none)
-    fill = th.zeros_like(new.seg_len)
-    if state_segment is not None:  # the continued state's tokens come first, for rows still in that segment
-        fill = th.where((piece == -1) | (piece == 0), end.state_fill, 0)
+    from_state = th.zeros_like(end.n_segments)
+    if continues_state_segment:  # the continued state's tokens come first, for rows still in that segment
+        from_state = th.where((piece == -1) | (piece == 0), end.state_fill, 0)
+    length = from_state.clone()
+    for c in sorted(set(piece[piece >= 0].tolist())):
+        b = plan.pieces[c].rows  # a piece holds only its leading rows
+        length[:b] += th.where(piece[:b] == c, plan.pieces[c].lengths[:b], 0)
+    return length, from_state
+
+
+def _pack_segments(new: MemoState, plan: Plan, state_segment: BlockKV | None, segment_kv: Sequence[BlockKV]) -> None:
+    """Copy each row's in-progress segment KV (the continued state's and/or its last piece's) into the segment region."""
+    piece = plan.end.segment_piece
+    length, fill = _segment_fills(plan, state_segment is not None)
+    if state_segment is not None:
         _copy_tokens(new, state_segment, fill, th.zeros_like(fill))
-    length = fill.clone()
     for c in sorted(set(piece[piece >= 0].tolist())):
         kv = segment_kv[c]
-        b = kv.k[0].shape[0]  # a piece holds only its leading rows
+        b = kv.k[0].shape[0]
         take = th.where(piece[:b] == c, plan.pieces[c].lengths[:b], 0)
         _copy_tokens(new, kv, take, fill[:b])
-        length[:b] += take
     new.seg_len.copy_(length)
 
 
