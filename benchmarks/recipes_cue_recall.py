@@ -31,8 +31,7 @@ from sb3_memo.common.stats import seed_summary
 def train(recipe: str, seed: int, steps: int) -> float:
     kwargs = parse_recipe(recipe)
     memory = dict(d_model=32, n_layers=1, n_heads=2, d_ff=64, l_seg=8, l_sum=2)
-    if "seg_jitter" in kwargs:
-        memory["seg_jitter"] = kwargs.pop("seg_jitter")
+    memory.update(kwargs.pop("memory", {}))
     model = MemoPPO(
         "MlpPolicy",
         make_vec_env(CueRecall, n_envs=8, seed=seed),

@@ -160,7 +160,7 @@ def _cartpole_no_vel_best_eval(seed: int) -> float:
             ortho_init=False,
             shared_memory=False,
             net_arch=dict(pi=[64], vf=[64]),
-            memory_kwargs=dict(d_model=64, n_layers=1, n_heads=4, d_ff=128, l_seg=16, l_sum=2, seg_jitter=0.2),
+            memory_kwargs=dict(d_model=64, n_layers=1, n_heads=4, d_ff=128, l_seg=64, l_sum=2, seg_jitter=0.2),
         ),
     )
     with tempfile.TemporaryDirectory() as log_path:  # EvalCallback keeps its history only with a log_path

@@ -41,13 +41,14 @@ def parse_recipe(spec: str) -> dict[str, Any]:
     A ``--prefix`` value as MemoPPO arguments.
 
     ``mode`` or ``mode:k`` (``window:4``, ``grad:2``: ``prefix_grad_segments=k``), optionally followed by
-    ``,old_policy=behaviour``, ``,seg_jitter=0.2`` (the memory config's segment randomisation) and
-    ``,shared_memory=False`` (the critic's own memory core, as RecurrentPPO's ``enable_critic_lstm=True``), e.g.
-    ``state,old_policy=behaviour,seg_jitter=0.2`` for the recipe that was the default before.
+    ``,old_policy=behaviour``, ``,shared_memory=False`` (the critic's own memory core, as RecurrentPPO's
+    ``enable_critic_lstm=True``) and memory-config changes to the workload's: ``,seg_jitter=0.2`` (segment
+    randomisation), ``,l_seg=64``, ``,l_sum=4`` and ``,residual=gru``. E.g. ``state,old_policy=behaviour,seg_jitter=0.2``
+    is the recipe that was the default before.
 
     :param spec: The recipe.
-    :return: ``train_prefix``, and where given ``prefix_grad_segments``, ``old_policy``, ``seg_jitter`` and
-        ``shared_memory``.
+    :return: ``train_prefix``, and where given ``prefix_grad_segments``, ``old_policy``, ``shared_memory`` and
+        ``memory`` (the memory-config changes).
     """
     head, *options = spec.split(",")
     mode, _, k = head.partition(":")
@@ -58,7 +59,11 @@ def parse_recipe(spec: str) -> dict[str, Any]:
         if key == "old_policy" and value in ("update", "behaviour"):
             recipe["old_policy"] = value
         elif key == "seg_jitter" and value.replace(".", "", 1).isdigit():
-            recipe["seg_jitter"] = float(value)
+            recipe.setdefault("memory", {})["seg_jitter"] = float(value)
+        elif key in ("l_seg", "l_sum") and value.isdigit():
+            recipe.setdefault("memory", {})[key] = int(value)
+        elif key == "residual" and value in ("add", "gru"):
+            recipe.setdefault("memory", {})["residual"] = value
         elif key == "shared_memory" and value in ("True", "False"):
             recipe["shared_memory"] = value == "True"
         else:
@@ -66,7 +71,8 @@ def parse_recipe(spec: str) -> dict[str, Any]:
     if bad:
         raise argparse.ArgumentTypeError(
             f"bad recipe {spec!r}: use one of {PREFIX_MODES}, or window:K / grad:K with K segments, then optionally "
-            "',old_policy=update|behaviour', ',seg_jitter=X' and ',shared_memory=True|False'"
+            "',old_policy=update|behaviour', ',shared_memory=True|False', ',seg_jitter=X', ',l_seg=N', ',l_sum=N' "
+            "and ',residual=add|gru'"
         )
     return recipe
 
@@ -195,8 +201,8 @@ def time_learn_interleaved(models: list[BaseAlgorithm], timesteps: int) -> list[
 
 def _memo(work: Workload, recipe: dict[str, Any], seed: int) -> MemoPPO:
     policy_kwargs = dict(work.memo_kwargs)
-    if "seg_jitter" in recipe:
-        policy_kwargs["memory_kwargs"] = {**policy_kwargs["memory_kwargs"], "seg_jitter": recipe.pop("seg_jitter")}
+    if "memory" in recipe:
+        policy_kwargs["memory_kwargs"] = {**policy_kwargs["memory_kwargs"], **recipe.pop("memory")}
     if "shared_memory" in recipe:
         policy_kwargs["shared_memory"] = recipe.pop("shared_memory")
     return MemoPPO("MlpPolicy", work.make_env(seed), seed=seed, policy_kwargs=policy_kwargs, **recipe, **work.ppo)

@@ -9,10 +9,10 @@
 # LSTM 64 with its critic LSTM); the CartPoleNoVel entry gives the critic its own core, so about 66k there.
 #
 # Memory keys (policy_kwargs.memory_kwargs, see sb3_memo.memory.MemoConfig): variant, d_model, n_layers, n_heads,
-# d_ff, l_seg (a summary every l_seg steps), l_sum (summary tokens), seg_jitter, dropout, stream_window (streaming
-# KV budget, in training and acting), tbptt_segments (the AC-TBTT baseline), direct_kv (ablation). MemoPPO's own
-# keys go at the top level: train_prefix ("window", the default | "grad" | "no_grad" | "state"), prefix_grad_segments,
-# old_policy, max_history.
+# d_ff, residual ("add" | "gru"), l_seg (a summary every l_seg steps), l_sum (summary tokens), seg_jitter, dropout,
+# stream_window (streaming KV budget, in training and acting), tbptt_segments (the AC-TBTT baseline), direct_kv
+# (ablation). MemoPPO's own keys go at the top level: train_prefix ("window", the default | "grad" | "no_grad" |
+# "state"), prefix_grad_segments, old_policy, max_history.
 #
 # "Not tuned yet" means: nobody has run a search or a full-budget training of this entry on this machine. Step
 # budgets marked "estimate" are guesses from the task's size. "Speed here" is env-steps/s of training measured with
@@ -54,7 +54,7 @@ CartPoleNoVel-v1:
   train_prefix: no_grad
   old_policy: behaviour
   policy_kwargs: "dict(ortho_init=False, shared_memory=False, net_arch=dict(pi=[64], vf=[64]),
-                       memory_kwargs=dict(variant='memo', d_model=64, n_layers=1, n_heads=4, d_ff=128, l_seg=16, l_sum=2, seg_jitter=0.2))"
+                       memory_kwargs=dict(variant='memo', d_model=64, n_layers=1, n_heads=4, d_ff=128, l_seg=64, l_sum=2, seg_jitter=0.2))"
 
 # Not tuned yet; starting point: the zoo's tuned ppo_lstm entry (PPO settings, gSDE). One shared memory trunk
 # (shared_memory=False would give the critic its own core, as enable_critic_lstm does, at twice the parameters).
