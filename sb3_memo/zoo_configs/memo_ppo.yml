@@ -26,18 +26,15 @@ default:
   policy: 'MlpPolicy'
 
 # Tuned by hand on this machine (2026-12-14, one learn(100_000) per run, 10 deterministic eval episodes; the
-# sweep is in docs/guide/memo_ppo.md, "Learning checks"). The zoo's tuned ppo_lstm entry with SB3's default Tanh,
+# sweep is in docs/guide/learning_log.md, "CartPoleNoVel"). The zoo's tuned ppo_lstm entry with SB3's default Tanh,
 # train_prefix no_grad, lr lin_5e-4 (above 5e-4 the transformer was unstable), and a separate critic core
-# (shared_memory=False, as the zoo's enable_critic_lstm=True): with a shared trunk this reached 115.8 at seed 0;
-# with the critic's own core, best evaluations of 500, 500 and 496 at seeds 0/1/2 (645-726 s per run, 2 runs
-# sharing the 2 cores). The slow test (tests/test_memo_ppo_learning.py) checks the best evaluation every 10k
-# steps reaches 450: it does (498 at 50k, 500 at 90k; 243 at the end: the policy oscillates).
-# Rewards are not normalised: with the zoo's default VecNormalize (rewards too) two seeds peaked at 385 and 351.
-# `sb3-memo compare` (3 seeds, 100k, 2026-12-14): final 412 +- 123 (238, 498, 500), 475 reached at 83k steps;
-# 618 +- 43 s per run (166 env-steps/s, 2 runs sharing the 2 cores).
-# Since 2026-12-16 MemoPPO's defaults are train_prefix "window", no segment randomisation and old_policy "update";
-# this entry keeps the settings it was measured with: seg_jitter 0.2 and old_policy "behaviour" (the new
-# defaults, measured beside the previous ones: docs/guide/learning_log.md, level within the noise here).
+# (shared_memory=False, as the zoo's enable_critic_lstm=True). Rewards are not normalised: with the zoo's default
+# VecNormalize (rewards too) two seeds peaked at 385 and 351. It keeps segment randomisation 0.2 and old_policy
+# "behaviour", the settings it was measured with.
+# l_seg 64 since 2026-12-16 (16 before: finals 238, 498, 500). `sb3-memo compare --env CartPoleNoVel-v1 --algos
+# memo_ppo ppo_lstm --seeds 3` (100k, 2026-12-16): finals 500, 500, 480.5 (IQM 494), 475 reached at 75k, 87.5k,
+# 25k; ppo_lstm 243, 500, 500 (IQM 414). 698-828 s per run (141 env-steps/s) against ppo_lstm's 290-370 s, with
+# 2-3 other processes on the 2 cores: the no_grad prefix re-runs each row's episode so far.
 CartPoleNoVel-v1:
   normalize: "{'norm_obs': True, 'norm_reward': False}"
   n_envs: 8
