@@ -53,12 +53,13 @@ CartPoleNoVel-v1:
   policy_kwargs: "dict(ortho_init=False, shared_memory=False, net_arch=dict(pi=[64], vf=[64]),
                        memory_kwargs=dict(variant='memo', d_model=64, n_layers=1, n_heads=4, d_ff=128, l_seg=64, l_sum=2, seg_jitter=0.2))"
 
-# Not tuned yet; starting point: the zoo's tuned ppo_lstm entry (PPO settings, gSDE). One shared memory trunk
-# (shared_memory=False would give the critic its own core, as enable_critic_lstm does, at twice the parameters).
-# l_seg 32 <= batch_size / 2, so the summary writer gets gradients with train_prefix "state". `sb3-memo compare
-# --env PendulumNoVel-v1 --algos memo_ppo ppo_lstm --seeds 3` (100k, 2026-12-16): finals -480, -223, -210 (IQM
-# -304; ppo_lstm -178), 333-419 s per run (303 env-steps/s, with 2-4 other runs on the 2 cores). The critic's own
-# core with lin_1e-3 and "window" did worse (finals -667, -500, -617): docs/guide/learning_log.md.
+# Starting point: the zoo's tuned ppo_lstm entry (PPO settings, gSDE). One shared memory trunk (shared_memory=False,
+# the critic's own core, did worse here). l_seg 32 <= batch_size / 2, so the summary writer gets gradients with
+# train_prefix "state". GTrXL's gated residuals (residual 'gru') since 2026-12-16: with them every seed held its
+# evaluations better than the plain blocks (mean of the last six evaluations -229 against -334 over seeds 0-2).
+# `sb3-memo compare --env PendulumNoVel-v1 --algos memo_ppo ppo_lstm --seeds 6` (100k, 2026-12-16): finals -202,
+# -246, -338, -199, -587, -277 (IQM -266; ppo_lstm -227, -153, -153, -125, -131, -129, IQM -142); 146-384 s per
+# run against ppo_lstm's 343-980 s, 2-4 processes on the 2 cores. Runs: docs/guide/learning_log.md.
 PendulumNoVel-v1:
   normalize: True
   n_envs: 4
@@ -76,7 +77,7 @@ PendulumNoVel-v1:
   sde_sample_freq: 4
   train_prefix: state
   policy_kwargs: "dict(ortho_init=False, activation_fn=nn.ReLU, net_arch=dict(pi=[64], vf=[64]),
-                       memory_kwargs=dict(variant='memo', d_model=64, n_layers=1, n_heads=4, d_ff=128, l_seg=32, l_sum=4))"
+                       memory_kwargs=dict(variant='memo', d_model=64, n_layers=1, n_heads=4, d_ff=128, l_seg=32, l_sum=4, residual='gru'))"
 
 # Passive T-Maze, corridor 50. PPO settings as ppo_lstm.yml's TMaze50 entry. It keeps the settings it was measured
 # with (2026-12-14): train_prefix "grad", lr 3e-4, segment randomisation 0.2 with the acting log-probabilities as

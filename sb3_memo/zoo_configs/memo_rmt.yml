@@ -26,7 +26,7 @@ CartPoleNoVel-v1:
   train_prefix: no_grad
   old_policy: behaviour
   policy_kwargs: "dict(ortho_init=False, shared_memory=False, net_arch=dict(pi=[64], vf=[64]),
-                       memory_kwargs=dict(variant='rmt', d_model=64, n_layers=1, n_heads=4, d_ff=128, l_seg=16, l_sum=2, seg_jitter=0.2))"
+                       memory_kwargs=dict(variant='rmt', d_model=64, n_layers=1, n_heads=4, d_ff=128, l_seg=64, l_sum=2, seg_jitter=0.2))"
 
 # As memo_ppo.yml's PendulumNoVel-v1 entry, with variant 'rmt'. Not tuned yet.
 PendulumNoVel-v1:
@@ -46,7 +46,7 @@ PendulumNoVel-v1:
   sde_sample_freq: 4
   train_prefix: state
   policy_kwargs: "dict(ortho_init=False, activation_fn=nn.ReLU, net_arch=dict(pi=[64], vf=[64]),
-                       memory_kwargs=dict(variant='rmt', d_model=64, n_layers=1, n_heads=4, d_ff=128, l_seg=32, l_sum=4))"
+                       memory_kwargs=dict(variant='rmt', d_model=64, n_layers=1, n_heads=4, d_ff=128, l_seg=32, l_sum=4, residual='gru'))"
 
 # As memo_ppo.yml's sb3_memo/TMaze50-v0 entry, with variant 'rmt'. Not tuned yet.
 sb3_memo/TMaze50-v0: &tmaze
