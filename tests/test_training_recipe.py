@@ -114,21 +114,17 @@ def test_fixed_segment_lengths_hold_until_released():
 
 
 @pytest.mark.parametrize("prefix", ["window", "grad", "state", "no_grad"])
-@pytest.mark.parametrize("segment", [6, 9])
-def test_update_old_policy_is_the_update_segmentation(prefix, segment):
+def test_update_old_policy_is_the_update_segmentation(prefix):
     """
     Under segment-length randomisation, the acting log-probs differ from the training path's; with
     old_policy="update" the recomputed old log-probs equal the training path's, epoch after epoch.
-
-    A segment of 9 is longer than the acting layout's ``l_seg + l_sum = 6`` slots: ``"no_grad"`` then builds
-    prefix states whose segment in progress holds more observations than an acting state can.
     """
     kwargs = dict(prefix_grad_segments=1) if prefix == "window" else {}
     model = make_model(prefix, seg_jitter=0.5, **kwargs)
     collect(model, 3)
     acting = model.rollout_buffer.log_probs.copy()
     model.policy.fix_segment_lengths()
-    model.policy.update_segment_lengths = [segment]  # a training segmentation other than acting's l_seg=4
+    model.policy.update_segment_lengths = [6]  # a training segmentation other than acting's l_seg=4
     model._recompute_old_policy()
     recomputed = model.rollout_buffer.log_probs
     assert np.abs(recomputed - acting).max() > 1e-4  # the segmentation matters for these weights

@@ -243,10 +243,8 @@ class Block(nn.Module):
         """
         # ``scale`` rescales the residual branches of a block kept under depth dropout.
         h = self.resid_dropout(self.attn(self.attn_norm(x), cos, sin, mask, kv))
-        x = self._merge(x, h if scale == 1.0 else scale * h, self.attn_gate)
+        h = h if scale == 1.0 else scale * h
+        x = x + h if self.attn_gate is None else self.attn_gate(x, F.relu(h))
         h = self.resid_dropout(self.mlp(self.mlp_norm(x)))
-        return self._merge(x, h if scale == 1.0 else scale * h, self.mlp_gate)
-
-    @staticmethod
-    def _merge(x: th.Tensor, h: th.Tensor, gate: GRUGate | None) -> th.Tensor:
-        return x + h if gate is None else gate(x, F.relu(h))
+        h = h if scale == 1.0 else scale * h
+        return x + h if self.mlp_gate is None else self.mlp_gate(x, F.relu(h))

@@ -327,11 +327,11 @@ def state_from_plan(
     """
     end = plan.end
     B, dev = len(end.n_segments), end.n_segments.device
-    seg_capacity = None
-    if config.uses_summaries and B > 0:
-        # Under a randomised segment length the segment in progress can be longer than l_seg + l_sum slots.
-        fill, _ = _segment_fills(plan, state_segment is not None)
-        seg_capacity = max(MemoState.seg_capacity_for(config), int(fill.max()))
+    seg_capacity, fills = None, None
+    if config.uses_summaries:
+        fills = _segment_fills(plan, state_segment is not None)
+        if B > 0:  # under a randomised segment length the segment in progress can outgrow l_seg + l_sum slots
+            seg_capacity = max(MemoState.seg_capacity_for(config), int(fills[0].max()))
     max_steps = int(end.trial_step.max()) if B else 0
     new = MemoState.zeros(config, B, device=dev, dtype=dtype, max_steps=max_steps, seg_capacity=seg_capacity)
     if config.memory_budget is None and config.variant != "rmt":
@@ -356,7 +356,7 @@ def state_from_plan(
     if end.episode is not None:
         new.episode.copy_(end.episode)
     if config.uses_summaries:
-        _pack_segments(new, plan, state_segment, segment_kv)
+        _pack_segments(new, plan, state_segment, segment_kv, *fills)
     return new
 
 
@@ -374,10 +374,20 @@ def _segment_fills(plan: Plan, continues_state_segment: bool) -> tuple[th.Tensor
     return length, from_state
 
 
-def _pack_segments(new: MemoState, plan: Plan, state_segment: BlockKV | None, segment_kv: Sequence[BlockKV]) -> None:
-    """Copy each row's in-progress segment KV (the continued state's and/or its last piece's) into the segment region."""
+def _pack_segments(
+    new: MemoState,
+    plan: Plan,
+    state_segment: BlockKV | None,
+    segment_kv: Sequence[BlockKV],
+    length: th.Tensor,
+    fill: th.Tensor,
+) -> None:
+    """
+    Copy each row's in-progress segment KV (the continued state's and/or its last piece's) into the segment region.
+
+    ``length`` and ``fill`` are :func:`_segment_fills`'s: the segment's length, and its tokens from the state.
+    """
     piece = plan.end.segment_piece
-    length, fill = _segment_fills(plan, state_segment is not None)
     if state_segment is not None:
         _copy_tokens(new, state_segment, fill, th.zeros_like(fill))
     for c in sorted(set(piece[piece >= 0].tolist())):
