@@ -437,6 +437,26 @@ def test_a_rollout_of_one_transition_with_advantage_normalisation_is_an_error():
     assert all(th.isfinite(p).all() for p in model.policy.parameters())
 
 
+def test_schedules_never_see_a_negative_progress():
+    """learn(40) with 16-step rollouts ends at 48 steps: SB3 would call the last update's schedules at -0.2."""
+    seen: list[float] = []
+
+    def linear(progress_remaining: float) -> float:
+        seen.append(progress_remaining)
+        return progress_remaining * 1e-3
+
+    model = MemoPPO(
+        "MlpPolicy", "CartPole-v1", n_steps=16, batch_size=16, n_epochs=1, learning_rate=linear, clip_range=linear,
+        seed=0, policy_kwargs=tiny_kwargs(),
+    )  # fmt: skip
+    before = [p.detach().clone() for p in model.policy.parameters()]
+    model.learn(40)
+    assert model.num_timesteps == 48
+    assert min(seen) == 0.0 and seen[-1] == 0.0
+    assert model.policy.optimizer.param_groups[0]["lr"] == 0.0
+    assert any(not th.equal(a, b) for a, b in zip(before, model.policy.parameters(), strict=True))
+
+
 def test_a_remainder_of_one_transition_is_not_its_own_minibatch():
     """n_steps=33, batch_size=32: the packer would leave a minibatch of 1 (NaN advantage std); it is merged."""
     model = MemoPPO("MlpPolicy", "CartPole-v1", n_steps=33, batch_size=32, n_epochs=2, seed=0, policy_kwargs=tiny_kwargs())

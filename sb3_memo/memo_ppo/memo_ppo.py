@@ -782,6 +782,21 @@ class MemoPPO(RecurrentPPO):
             progress_bar=progress_bar,
         )
 
+    def _update_current_progress_remaining(self, num_timesteps: int, total_timesteps: int) -> None:
+        """
+        SB3's progress, kept at or above 0.
+
+        The last rollout overshoots ``total_timesteps`` unless it is a multiple of ``n_steps * n_envs``, and
+        SB3 computes the last update's progress after that rollout: below 0. A linear schedule (rl-zoo's
+        ``lin_1e-3``) then gives a negative learning rate and clip range, so the last update ascends the loss.
+        At 0, a linear schedule's last update is a no-op.
+
+        :param num_timesteps: Env steps so far.
+        :param total_timesteps: The ``learn`` call's budget.
+        """
+        super()._update_current_progress_remaining(num_timesteps, total_timesteps)
+        self._current_progress_remaining = max(self._current_progress_remaining, 0.0)
+
     @classmethod
     def load(cls, path, env=None, device="auto", custom_objects=None, print_system_info=False, force_reset=True, **kwargs):
         """

@@ -55,11 +55,9 @@ CartPoleNoVel-v1:
 
 # Starting point: the zoo's tuned ppo_lstm entry (PPO settings, gSDE). One shared memory trunk (shared_memory=False,
 # the critic's own core, did worse here). l_seg 32 <= batch_size / 2, so the summary writer gets gradients with
-# train_prefix "state". GTrXL's gated residuals (residual 'gru') since 2026-12-16: with them every seed held its
-# evaluations better than the plain blocks (mean of the last six evaluations -229 against -334 over seeds 0-2).
-# `sb3-memo compare --env PendulumNoVel-v1 --algos memo_ppo ppo_lstm --seeds 6` (100k, 2026-12-16): finals -202,
-# -246, -338, -199, -587, -277 (IQM -266; ppo_lstm -227, -153, -153, -125, -131, -129, IQM -142); 146-384 s per
-# run against ppo_lstm's 343-980 s, 2-4 processes on the 2 cores. Runs: docs/guide/learning_log.md.
+# train_prefix "state". A linear learning-rate decay (lin_1e-3) since 2026-12-16, once MemoPPO's schedules stopped at
+# progress 0 (the last update of a 1e5 budget had run at a negative learning rate): seeds 0-2 ended at -184, -152,
+# -172 against -480, -223, -210 at a constant 1e-3. Runs and the 6-seed comparison: docs/guide/learning_log.md.
 PendulumNoVel-v1:
   normalize: True
   n_envs: 4
@@ -71,13 +69,13 @@ PendulumNoVel-v1:
   gamma: 0.9
   n_epochs: 10
   ent_coef: 0.0
-  learning_rate: !!float 1e-3
+  learning_rate: lin_1e-3
   clip_range: 0.2
   use_sde: True
   sde_sample_freq: 4
   train_prefix: state
   policy_kwargs: "dict(ortho_init=False, activation_fn=nn.ReLU, net_arch=dict(pi=[64], vf=[64]),
-                       memory_kwargs=dict(variant='memo', d_model=64, n_layers=1, n_heads=4, d_ff=128, l_seg=32, l_sum=4, residual='gru'))"
+                       memory_kwargs=dict(variant='memo', d_model=64, n_layers=1, n_heads=4, d_ff=128, l_seg=32, l_sum=4))"
 
 # Passive T-Maze, corridor 50. PPO settings as ppo_lstm.yml's TMaze50 entry. It keeps the settings it was measured
 # with (2026-12-14): train_prefix "grad", lr 3e-4, segment randomisation 0.2 with the acting log-probabilities as

@@ -40,13 +40,13 @@ PendulumNoVel-v1:
   gamma: 0.9
   n_epochs: 10
   ent_coef: 0.0
-  learning_rate: !!float 1e-3
+  learning_rate: lin_1e-3
   clip_range: 0.2
   use_sde: True
   sde_sample_freq: 4
   train_prefix: state
   policy_kwargs: "dict(ortho_init=False, activation_fn=nn.ReLU, net_arch=dict(pi=[64], vf=[64]),
-                       memory_kwargs=dict(variant='rmt', d_model=64, n_layers=1, n_heads=4, d_ff=128, l_seg=32, l_sum=4, residual='gru'))"
+                       memory_kwargs=dict(variant='rmt', d_model=64, n_layers=1, n_heads=4, d_ff=128, l_seg=32, l_sum=4))"
 
 # As memo_ppo.yml's sb3_memo/TMaze50-v0 entry, with variant 'rmt'. Not tuned yet.
 sb3_memo/TMaze50-v0: &tmaze
