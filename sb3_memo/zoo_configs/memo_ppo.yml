@@ -57,7 +57,9 @@ CartPoleNoVel-v1:
 # the critic's own core, did worse here). l_seg 32 <= batch_size / 2, so the summary writer gets gradients with
 # train_prefix "state". A linear learning-rate decay (lin_1e-3) since 2026-12-16, once MemoPPO's schedules stopped at
 # progress 0 (the last update of a 1e5 budget had run at a negative learning rate): seeds 0-2 ended at -184, -152,
-# -172 against -480, -223, -210 at a constant 1e-3. Runs and the 6-seed comparison: docs/guide/learning_log.md.
+# -172 against -480, -223, -210 at a constant 1e-3. `sb3-memo compare --env PendulumNoVel-v1 --algos memo_ppo ppo_lstm
+# --seeds 6` (100k, 2026-12-16): finals -184, -152, -172, -184, -237, -144 (IQM -173; ppo_lstm -227, -153, -153,
+# -125, -131, -129, IQM -142); 102-253 s per run against ppo_lstm's 340-843 s, 2-4 processes on the 2 cores.
 PendulumNoVel-v1:
   normalize: True
   n_envs: 4
