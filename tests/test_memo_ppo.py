@@ -76,6 +76,7 @@ CRITIC_KWARGS = [
     dict(share_features_extractor=False, shared_memory=False),
     dict(shared_memory=False),
     dict(shared_memory=False, memory_kwargs=dict(d_model=8, n_heads=2, dropout=0.5, n_layers=2)),
+    dict(detach_critic_memory=True),
     dict(memory_kwargs=dict(d_model=8, n_heads=2, dropout=0.5, n_layers=2)),
     dict(memory_kwargs=dict(variant="rmt")),
     dict(memory_kwargs=dict(variant="fct")),
@@ -113,6 +114,8 @@ def test_policy_kwargs(policy_kwargs):
 def test_check():
     with pytest.raises(ValueError, match="shared_memory=False"):
         MemoPPO("MlpPolicy", "CartPole-v1", policy_kwargs=dict(share_features_extractor=False, shared_memory=True))
+    with pytest.raises(ValueError, match="pass shared_memory=True, or drop detach_critic_memory"):
+        MemoPPO("MlpPolicy", "CartPole-v1", policy_kwargs=dict(shared_memory=False, detach_critic_memory=True))
 
 
 @WHOLE_ROLLOUT
@@ -370,6 +373,35 @@ def test_update_logs_the_gradient_norm_of_each_module(tmp_path):
     assert {"memory", "memory_in", "mlp_extractor", "action_net"} <= set(norms)
     assert all(np.isfinite(v) for v in norms.values()) and norms["memory"] > 0
     assert norms.get("critic_memory", 0.0) == 0.0  # vf_coef=0: nothing reaches the critic's own core
+
+
+@pytest.mark.parametrize("detach", [False, True])
+def test_detached_critic_keeps_the_value_loss_out_of_the_shared_memory(tmp_path, detach):
+    """With ``detach_critic_memory``, the value loss trains only the critic's head; without, the shared trunk too."""
+    model = MemoPPO(
+        "MlpPolicy",
+        "CartPole-v1",
+        n_steps=32,
+        batch_size=32,
+        n_epochs=1,
+        seed=0,
+        policy_kwargs={**tiny_kwargs(), "detach_critic_memory": detach},
+    )
+    model.learn(32)
+    buffer, policy = model.rollout_buffer, model.policy
+    policy.set_training_mode(True)
+    samples = next(buffer.get(model.batch_size))
+    values, log_prob, _ = policy.evaluate_actions(samples.observations, samples.actions.long().flatten(), samples.lstm_states)
+    trunk = [*policy.memory.parameters(), *policy.memory_in.parameters()]
+    value_grads = th.autograd.grad(values.sum(), trunk, allow_unused=True, retain_graph=True)
+    reached = [g is not None and bool(g.abs().sum() > 0) for g in value_grads]
+    assert not any(reached) if detach else all(reached)
+    head = th.autograd.grad(values.sum(), [*policy.value_net.parameters()], allow_unused=True, retain_graph=True)
+    assert all(g is not None and g.abs().sum() > 0 for g in head)
+    policy_grads = th.autograd.grad(log_prob.sum(), trunk, allow_unused=True)
+    assert all(g is not None and g.abs().sum() > 0 for g in policy_grads)  # the policy loss still trains the memory
+    model.save(tmp_path / "model")
+    assert MemoPPO.load(tmp_path / "model").policy.detach_critic_memory is detach
 
 
 @pytest.mark.parametrize(

@@ -79,6 +79,9 @@ class MemoActorCriticPolicy(ActorCriticPolicy):
         variant, sizes, ``l_seg``, ``l_sum``, segment randomisation, dropout, windows.
     :param shared_memory: Actor and critic share the memory trunk (not detached: the value loss trains it too).
         ``False`` gives the critic its own memory core of the same config.
+    :param detach_critic_memory: With ``shared_memory=True``, the critic reads the shared trunk's output detached,
+        so only the policy loss trains the memory (and the features extractor), as sb3-contrib's ``shared_lstm=True``
+        does: the value head then learns on the actor's memory features at a shared trunk's cost.
     :param inner_episode_flag: Where the observation says that an inner episode starts (a Dict key, such as
         :class:`~sb3_memo.common.wrappers.TrialWrapper`'s ``"episode_start"``, or an index into a flat Box).
         Needed by the no-IEA baseline (``inter_episode_attention=False``) and the paper's FCT positions
@@ -107,6 +110,7 @@ class MemoActorCriticPolicy(ActorCriticPolicy):
         memory_kwargs: dict[str, Any] | MemoConfig | None = None,
         shared_memory: bool = True,
         inner_episode_flag: str | int | None = None,
+        detach_critic_memory: bool = False,
     ) -> None:
         self.memory_config = make_memory_config(memory_kwargs)
         if self.memory_config.uses_inner_episodes and inner_episode_flag is None:
@@ -120,7 +124,13 @@ class MemoActorCriticPolicy(ActorCriticPolicy):
                 "share_features_extractor=False gives the critic its own features, so it needs its own memory: "
                 "also pass shared_memory=False."
             )
+        if detach_critic_memory and not shared_memory:
+            raise ValueError(
+                "detach_critic_memory=True detaches the critic from the shared memory trunk, but shared_memory=False "
+                "gives the critic a core of its own: pass shared_memory=True, or drop detach_critic_memory."
+            )
         self.shared_memory = shared_memory
+        self.detach_critic_memory = detach_critic_memory
         # Segment lengths fixed for one PPO update, one per memory core (see fix_segment_lengths).
         self.update_segment_lengths: list[int] | None = None
         if optimizer_class is th.optim.Adam and optimizer_kwargs is None:
@@ -166,6 +176,7 @@ class MemoActorCriticPolicy(ActorCriticPolicy):
             memory_kwargs=dict(vars(self.memory_config)),
             shared_memory=self.shared_memory,
             inner_episode_flag=self.inner_episode_flag,
+            detach_critic_memory=self.detach_critic_memory,
         )
         return data
 
@@ -469,7 +480,8 @@ class MemoActorCriticPolicy(ActorCriticPolicy):
             plans = rows.plans.setdefault(i, {})
             s = None if self.update_segment_lengths is None else self.update_segment_lengths[i]
             trunks.append(self._trunk_rows(core, x, rows, init, self._inner_starts(rows.observations), plans, s))
-        latent_pi, latent_vf = self.mlp_extractor.forward_actor(trunks[0]), self.mlp_extractor.forward_critic(trunks[-1])
+        trunk_vf = trunks[0].detach() if self.detach_critic_memory else trunks[-1]
+        latent_pi, latent_vf = self.mlp_extractor.forward_actor(trunks[0]), self.mlp_extractor.forward_critic(trunk_vf)
         distribution = self._get_action_dist_from_latent(latent_pi)
         return self.value_net(latent_vf), distribution.log_prob(actions), distribution.entropy()
 
