@@ -58,6 +58,7 @@ def test_bench_workload_rows(capsys):
             dict(train_prefix="state", old_policy="behaviour", memory=dict(seg_jitter=0.2)),
         ),
         ("window,shared_memory=False", dict(train_prefix="window", shared_memory=False)),
+        ("window:0,window_grad=False", dict(train_prefix="window", prefix_grad_segments=0, window_grad=False)),
         (
             "no_grad,l_seg=64,l_sum=2,residual=gru",
             dict(train_prefix="no_grad", memory=dict(l_seg=64, l_sum=2, residual="gru")),
@@ -70,7 +71,16 @@ def test_recipes_parse_to_memo_ppo_arguments(spec, recipe):
 
 @pytest.mark.parametrize(
     "spec",
-    ["nope", "state:2", "window:x", "window,seg_jitter=a", "window,shared_memory=0", "window,l_seg=x", "window,residual=lstm"],
+    [
+        "nope",
+        "state:2",
+        "window:x",
+        "window,seg_jitter=a",
+        "window,shared_memory=0",
+        "window,l_seg=x",
+        "window,residual=lstm",
+        "grad,window_grad=False",
+    ],
 )
 def test_bad_recipes_name_the_choices(spec):
     with pytest.raises(argparse.ArgumentTypeError, match="bad recipe"):

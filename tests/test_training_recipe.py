@@ -100,6 +100,32 @@ def test_window_reach_is_its_segments_before_the_rollout_start():
     assert grad > 1e-8
 
 
+@pytest.mark.parametrize("window", [0, 2])
+def test_window_without_grad_changes_gradients_not_values(window):
+    """
+    ``window_grad=False`` runs the window before the rollout start under ``no_grad``: the log-probs and values
+    are the window recipe's, and a loss no longer reaches the row's first observation (before the rollout).
+    """
+    results = []
+    for window_grad in (True, False):
+        model = make_model("window", seg_jitter=0.5, prefix_grad_segments=window, window_grad=window_grad)
+        collect(model, 3)
+        model.policy.fix_segment_lengths()
+        model.policy.update_segment_lengths = [6]  # segments that do not line up with the window's l_seg=4 start
+        model._recompute_old_policy()
+        results.append((model.rollout_buffer.log_probs.copy(), model.rollout_buffer.values.copy(), *reach(model)))
+    (lp, v, distance, grad), (lp_ng, v_ng, distance_ng, grad_ng) = results
+    np.testing.assert_allclose(lp_ng, lp, atol=TOL, rtol=0)
+    np.testing.assert_allclose(v_ng, v, atol=TOL, rtol=0)
+    assert distance_ng == distance > 0  # the same rows, starting before the rollout
+    assert grad > 1e-8 and grad_ng == 0.0
+
+
+def test_window_grad_needs_the_window():
+    with pytest.raises(ValueError, match="pass train_prefix='window', or drop window_grad"):
+        make_model("grad", window_grad=False)
+
+
 def test_fixed_segment_lengths_hold_until_released():
     model = make_model("window", seg_jitter=0.5)
     policy = model.policy

@@ -424,9 +424,10 @@ class MemoActorCriticPolicy(ActorCriticPolicy):
         s = segment_length if segment_length is not None else core.draw_segment_length()
         k = rows.prefix_grad_segments
         grad_start = th.zeros_like(rows.lengths)
-        if init_state is None and k is not None:
-            # k = 0: the whole prefix under no_grad; k > 0: from the segment boundary k segments before the loss steps.
-            grad_start = rows.loss_start.clone() if k == 0 else th.clamp(rows.loss_start // s - k, min=0) * s
+        if k == 0:  # the whole prefix under no_grad (after init_state, if any)
+            grad_start = rows.loss_start.clone()
+        elif init_state is None and k is not None:  # from the segment boundary k segments before the loss steps
+            grad_start = th.clamp(rows.loss_start // s - k, min=0) * s
         if int(grad_start.max()) == 0:
             t = th.arange(T, device=x.device)
             loss_steps = (t >= rows.loss_start[:, None]) & (t < rows.lengths[:, None])
@@ -441,7 +442,13 @@ class MemoActorCriticPolicy(ActorCriticPolicy):
             )[0]
         with th.no_grad():
             _, prefix_state = core.forward_trials(
-                x.detach(), grad_start, inner_episode_starts=inner, segment_length=s, return_state=True, plan_cache=plans
+                x.detach(),
+                grad_start,
+                state=init_state,
+                inner_episode_starts=inner,
+                segment_length=s,
+                return_state=True,
+                plan_cache=plans,
             )
         rest = rows.lengths - grad_start
         width = int(rest.max())

@@ -99,8 +99,14 @@ class MemoPPO(RecurrentPPO):
         row). The docs' learning page has the measurements behind the default.
     :param prefix_grad_segments: With ``train_prefix="grad"``, keep gradients only through the last ``k``
         segments before the loss steps (the rest of the prefix runs under ``no_grad``); ``None``: all.
-        With ``train_prefix="window"``, the number of segments before the rollout start that keep gradients
-        (``None``: 1).
+        With ``train_prefix="window"``, the window's width: the number of segments before the rollout start
+        that rows re-run (with gradients unless ``window_grad=False``; ``None``: 1).
+    :param window_grad: With ``train_prefix="window"``, ``False`` re-runs a row's prefix (its window, and the
+        rollout's steps before its loss steps) under ``no_grad``: a loss then reaches only the summaries written
+        inside its row, as with ``"no_grad"``, but the re-run starts at the window (with
+        ``prefix_grad_segments=0``: at the segment open at the rollout start), where ``"no_grad"`` re-runs the
+        trial from its first step. The prefix still runs with the current weights in every epoch, unlike
+        ``"state"``'s stored acting states.
     :param max_history: Most steps of trial history kept per env (``None``: unbounded); truncation is
         logged under ``memory/history_truncated_steps``.
     :param old_policy: Where PPO's "old" log-probabilities and values come from. ``"update"``: each update
@@ -172,6 +178,7 @@ class MemoPPO(RecurrentPPO):
         device: th.device | str = "auto",
         train_prefix: str = "window",
         prefix_grad_segments: int | None = None,
+        window_grad: bool = True,
         max_history: int | None = None,
         refresh: bool = True,
         old_policy: str = "update",
@@ -210,9 +217,14 @@ class MemoPPO(RecurrentPPO):
             raise ValueError(
                 "prefix_grad_segments needs train_prefix='grad' or 'window' and a value >= 0 (or None for the default)."
             )
+        if not window_grad and train_prefix != "window":
+            raise ValueError(
+                f"window_grad=False runs the window of train_prefix='window' under no_grad, but train_prefix="
+                f"{train_prefix!r} has no window: pass train_prefix='window', or drop window_grad."
+            )
         if n_steps < 1:
             raise ValueError(f"n_steps must be >= 1, got {n_steps}.")
-        self.train_prefix, self.prefix_grad_segments = train_prefix, prefix_grad_segments
+        self.train_prefix, self.prefix_grad_segments, self.window_grad = train_prefix, prefix_grad_segments, window_grad
         self.max_history, self.refresh = max_history, refresh
         self.refresh_seconds = 0.0  # total spent refreshing (for benchmarks)
         # (window starts, states there) built by the refresh for the next update's "window" rows
@@ -331,7 +343,7 @@ class MemoPPO(RecurrentPPO):
             history=self.trial_history,
             row_len=row_len,
             prefix=self.train_prefix,
-            prefix_grad_segments=None if self.train_prefix == "window" else self.prefix_grad_segments,
+            prefix_grad_segments=self._row_grad_segments(),
             gae_boundary=self.gae_boundary,
             initial_state=self.policy.initial_state,
         )
@@ -416,13 +428,13 @@ class MemoPPO(RecurrentPPO):
     def _warn_about_gradients(self, uses_summaries: bool, l_seg: int, row_len: int) -> None:
         if not uses_summaries:
             return
-        constant_prefix = self.train_prefix in ("no_grad", "state") or self.prefix_grad_segments == 0
+        constant_prefix = self.train_prefix in ("no_grad", "state") or self.prefix_grad_segments == 0 or not self.window_grad
         if constant_prefix and row_len < 2 * l_seg:
             warnings.warn(
                 f"With train_prefix={self.train_prefix!r}, a training row holds at most {row_len} loss steps "
                 f"(min(n_steps, batch_size)) but a summary is written every l_seg={l_seg} steps: the summary writer "
                 f"gets gradients only when a row writes and then reads a summary. Use n_steps and batch_size >= "
-                f"{2 * l_seg}, or train_prefix='window' or 'grad'.",
+                f"{2 * l_seg}, or train_prefix='grad' or 'window' (with window_grad=True).",
                 stacklevel=3,
             )
 
@@ -610,6 +622,12 @@ class MemoPPO(RecurrentPPO):
             grads = [p.grad for p in module.parameters() if p.grad is not None]
             if grads:  # kept as tensors: one read at the end of the update, not one per step
                 grad_norms.setdefault(name, []).append(th.nn.utils.get_total_norm(grads).detach())
+
+    def _row_grad_segments(self) -> int | None:
+        # A window row is re-run from its window start: with gradients throughout, or under no_grad before its loss steps.
+        if self.train_prefix == "window":
+            return None if self.window_grad else 0
+        return self.prefix_grad_segments
 
     @property
     def window_segments(self) -> int:
