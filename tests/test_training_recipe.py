@@ -121,6 +121,42 @@ def test_window_without_grad_changes_gradients_not_values(window):
     assert grad > 1e-8 and grad_ng == 0.0
 
 
+def prefix_gradients(model: MemoPPO) -> list[float]:
+    """Per row of the first minibatch: the gradient norm of all its loss steps' log-probs over its steps before them."""
+    model.policy.set_training_mode(True)
+    batch = next(model.rollout_buffer.get(model.batch_size))
+    rows = batch.lstm_states
+    rows.observations.requires_grad_(True)
+    _, log_prob, _ = model.policy.evaluate_actions(batch.observations, discrete(model, batch.actions), rows)
+    log_prob.sum().backward()
+    grad = rows.observations.grad
+    return [float(grad[r, : int(rows.loss_start[r])].norm()) for r in range(grad.shape[0])]
+
+
+@pytest.mark.parametrize("loss_from", [0, 6])
+def test_window_without_grad_stops_every_row_at_its_loss_steps(loss_from):
+    """
+    No row's loss reaches a step before its loss steps, with the update's loss range at the rollout start or
+    (as in a partial update) inside the rollout, where a row's prefix also holds the rollout's earlier steps.
+    """
+    norms = {}
+    for window_grad in (True, False):
+        model = make_model("window", prefix_grad_segments=1, window_grad=window_grad)
+        collect(model, 3)
+        model.rollout_buffer.set_loss_range(loss_from, N_STEPS)
+        norms[window_grad] = prefix_gradients(model)
+    assert max(norms[True]) > 1e-8  # the window recipe reaches back before the loss steps
+    assert all(n == 0.0 for n in norms[False])
+
+
+def test_window_grad_survives_save_and_load(tmp_path):
+    model = make_model("window", window_grad=False)
+    model.learn(2 * N_STEPS * 2)
+    model.save(tmp_path / "model")
+    loaded = MemoPPO.load(tmp_path / "model", env=model.get_env())
+    assert loaded.window_grad is False and loaded.rollout_buffer.prefix_grad_segments == 0
+
+
 def test_window_grad_needs_the_window():
     with pytest.raises(ValueError, match="pass train_prefix='window', or drop window_grad"):
         make_model("grad", window_grad=False)

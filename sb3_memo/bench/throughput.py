@@ -48,8 +48,7 @@ def parse_recipe(spec: str) -> dict[str, Any]:
 
     :param spec: The recipe.
     :return: ``train_prefix``, and where given ``prefix_grad_segments``, ``old_policy``, ``window_grad``,
-        ``shared_memory`` and
-        ``memory`` (the memory-config changes).
+        ``shared_memory`` and ``memory`` (the memory-config changes).
     """
     head, *options = spec.split(",")
     mode, _, k = head.partition(":")

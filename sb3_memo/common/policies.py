@@ -77,11 +77,11 @@ class MemoActorCriticPolicy(ActorCriticPolicy):
         ``eps=1e-5``, with ``fused=True``).
     :param memory_kwargs: The memory config (:class:`~sb3_memo.memory.MemoConfig` or a dict of its fields):
         variant, sizes, ``l_seg``, ``l_sum``, segment randomisation, dropout, windows.
-    :param shared_memory: Actor and critic share the memory trunk (not detached: the value loss trains it too).
-        ``False`` gives the critic its own memory core of the same config.
+    :param shared_memory: Actor and critic share the memory trunk (the value loss trains it too, unless
+        ``detach_critic_memory=True``). ``False`` gives the critic its own memory core of the same config.
     :param detach_critic_memory: With ``shared_memory=True``, the critic reads the shared trunk's output detached,
-        so only the policy loss trains the memory (and the features extractor), as sb3-contrib's ``shared_lstm=True``
-        does: the value head then learns on the actor's memory features at a shared trunk's cost.
+        so only the policy and entropy losses train the memory (and the features extractor), as sb3-contrib's
+        ``shared_lstm=True`` does: the value head then learns on the actor's memory features at a shared trunk's cost.
     :param inner_episode_flag: Where the observation says that an inner episode starts (a Dict key, such as
         :class:`~sb3_memo.common.wrappers.TrialWrapper`'s ``"episode_start"``, or an index into a flat Box).
         Needed by the no-IEA baseline (``inter_episode_attention=False``) and the paper's FCT positions

@@ -49,9 +49,11 @@ class MemoRows:
     :param observations: ``(R, T, *obs_shape)`` row observations (a dict of them for Dict spaces), zero padded.
     :param lengths: ``(R,)`` valid steps per row.
     :param loss_start: ``(R,)`` first loss step of each row.
-    :param init_state: States the rows continue from (``"state"`` prefix), or ``None`` (rows start at their trial).
-    :param prefix_grad_segments: ``None``: gradients through the whole prefix; ``0``: the prefix runs under
-        ``no_grad``; ``k``: gradients through the last ``k`` segments before the loss steps.
+    :param init_state: States the rows continue from (the ``"state"`` prefix's acting states, or the ``"window"``
+        prefix's window states), or ``None`` (rows start at their trial).
+    :param prefix_grad_segments: ``None``: gradients through the whole prefix; ``0``: the prefix (after
+        ``init_state``, if any) runs under ``no_grad``; ``k``: gradients through the last ``k`` segments before
+        the loss steps (rows without ``init_state`` only: the ``"grad"`` prefix).
     :param plans: Per memory core, the plans of its ``forward_trials`` calls on these rows (they do not
         depend on the weights, so later epochs over the same minibatch reuse them).
     """

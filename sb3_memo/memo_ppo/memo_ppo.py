@@ -631,7 +631,7 @@ class MemoPPO(RecurrentPPO):
 
     @property
     def window_segments(self) -> int:
-        """With ``train_prefix="window"``: segments before the rollout start that keep gradients."""
+        """With ``train_prefix="window"``: the window's width, in segments before the rollout start that rows re-run."""
         return DEFAULT_WINDOW_SEGMENTS if self.prefix_grad_segments is None else self.prefix_grad_segments
 
     def _window_starts(self, continuing: np.ndarray) -> np.ndarray:
