@@ -128,7 +128,7 @@ def test_tmaze50_is_solved_by_a_majority_of_seeds():
 def _cartpole_no_vel_best_eval(seed: int) -> float:
     """
     zoo_configs/memo_ppo.yml's CartPoleNoVel-v1 entry (the zoo's tuned ppo_lstm settings, Tanh,
-    ``train_prefix="no_grad"``, learning rate ``lin_5e-4``, a separate critic core like the zoo's
+    ``train_prefix="window"`` with ``window_grad=False``, learning rate ``lin_5e-4``, a separate critic core like the zoo's
     ``enable_critic_lstm=True``, ``VecNormalize`` without reward normalisation) for 100k env-steps, with an
     ``EvalCallback`` every 10k steps (10 deterministic episodes on a separate env with the synced normalisation),
     as rl-zoo3 and SB3 measure "reaches within 100k". Returns the best evaluation.
@@ -153,7 +153,9 @@ def _cartpole_no_vel_best_eval(seed: int) -> float:
         ent_coef=0.0,
         learning_rate=LinearSchedule(5e-4, 0.0, 1.0),
         clip_range=LinearSchedule(0.2, 0.0, 1.0),
-        train_prefix="no_grad",
+        train_prefix="window",
+        window_grad=False,  # the prefix from one segment before the rollout, under no_grad
+        prefix_grad_segments=1,
         old_policy="behaviour",  # the entry as measured: segment randomisation, a length per minibatch
         seed=seed,
         policy_kwargs=dict(

@@ -31,10 +31,12 @@ default:
 # (shared_memory=False, as the zoo's enable_critic_lstm=True). Rewards are not normalised: with the zoo's default
 # VecNormalize (rewards too) two seeds peaked at 385 and 351. It keeps segment randomisation 0.2 and old_policy
 # "behaviour", the settings it was measured with.
-# l_seg 64 since 2026-12-16 (16 before: finals 238, 498, 500). `sb3-memo compare --env CartPoleNoVel-v1 --algos
-# memo_ppo ppo_lstm --seeds 3` (100k, 2026-12-16): finals 500, 500, 480.5 (IQM 494), 475 reached at 75k, 87.5k,
-# 25k; ppo_lstm 243, 500, 500 (IQM 414). 698-828 s per run (141 env-steps/s) against ppo_lstm's 290-370 s, with
-# 2-3 other processes on the 2 cores: the no_grad prefix re-runs each row's episode so far.
+# l_seg 64 since 2026-12-16 (16 before: finals 238, 498, 500); there, no_grad ended at 500, 500, 480.5 in 698-828 s
+# per run against ppo_lstm's 290-370 s (it re-runs each row's episode so far). Since 2026-12-17 the same gradients
+# from a capped prefix: train_prefix window with window_grad False re-runs, under no_grad, only from one segment
+# before the rollout. `sb3-memo compare --env CartPoleNoVel-v1 --algos memo_ppo ppo_lstm --seeds 3` (100k,
+# 2026-12-17, 1082 s): finals 500, 494.4, 500 (IQM 498), 475 reached at 87.5k, 100k, 37.5k; ppo_lstm 243, 500,
+# 500 (IQM 414). 328, 468, 508 s per run against ppo_lstm's 187, 231, 326 s, with 1-2 other processes on the cores.
 CartPoleNoVel-v1:
   normalize: "{'norm_obs': True, 'norm_reward': False}"
   n_envs: 8
@@ -48,7 +50,9 @@ CartPoleNoVel-v1:
   ent_coef: 0.0
   learning_rate: lin_5e-4
   clip_range: lin_0.2
-  train_prefix: no_grad
+  train_prefix: window
+  window_grad: False
+  prefix_grad_segments: 1
   old_policy: behaviour
   policy_kwargs: "dict(ortho_init=False, shared_memory=False, net_arch=dict(pi=[64], vf=[64]),
                        memory_kwargs=dict(variant='memo', d_model=64, n_layers=1, n_heads=4, d_ff=128, l_seg=64, l_sum=2, seg_jitter=0.2))"
