@@ -375,6 +375,28 @@ def test_update_logs_the_gradient_norm_of_each_module(tmp_path):
     assert norms.get("critic_memory", 0.0) == 0.0  # vf_coef=0: nothing reaches the critic's own core
 
 
+def test_grad_norms_are_each_modules_total_norm():
+    """The fused per-module norms equal ``get_total_norm`` of each module's gradients; modules without any are left out."""
+    model = MemoPPO("MlpPolicy", "CartPole-v1", n_steps=32, batch_size=32, seed=0, policy_kwargs=tiny_kwargs())
+    modules = [(name, list(module.parameters())) for name, module in model.policy.named_children()]
+    gen = th.Generator().manual_seed(0)
+    for name, params in modules:
+        for p in params:
+            p.grad = None if name == "action_net" else th.randn(p.shape, generator=gen)
+    norms: dict[str, list[th.Tensor]] = {}
+    for _ in range(2):
+        MemoPPO._note_grad_norms(modules, norms)
+    expected = {
+        name: th.nn.utils.get_total_norm([p.grad for p in params])
+        for name, params in modules
+        if params and name != "action_net"
+    }
+    assert set(norms) == set(expected) and "memory" in norms
+    for name, value in expected.items():
+        assert len(norms[name]) == 2
+        th.testing.assert_close(norms[name][0], value)
+
+
 @pytest.mark.parametrize("detach", [False, True])
 def test_detached_critic_keeps_the_value_loss_out_of_the_shared_memory(tmp_path, detach):
     """With ``detach_critic_memory``, the value loss trains only the critic's head; without, the shared trunk too."""

@@ -602,7 +602,8 @@ class MemoPPO(RecurrentPPO):
                 if stale:
                     buffer.recompute_returns_and_advantage()
         grad_norms: dict[str, list[th.Tensor]] = {}
-        hook = self.policy.optimizer.register_step_pre_hook(lambda *_: self._note_grad_norms(grad_norms))
+        modules = [(name, list(module.parameters())) for name, module in self.policy.named_children()]
+        hook = self.policy.optimizer.register_step_pre_hook(lambda *_: self._note_grad_norms(modules, grad_norms))
         try:
             super().train()
         finally:
@@ -611,17 +612,28 @@ class MemoPPO(RecurrentPPO):
         for group, norms in grad_norms.items():
             self.logger.record(f"train/grad_norm/{group}", th.stack(norms).mean().item())
 
-    def _note_grad_norms(self, grad_norms: dict[str, list[th.Tensor]]) -> None:
+    @staticmethod
+    def _note_grad_norms(modules: list[tuple[str, list[th.nn.Parameter]]], grad_norms: dict[str, list[th.Tensor]]) -> None:
         """
         Before each optimizer step (so after SB3's ``max_grad_norm`` clipping), the gradient norm of each module.
 
         The memory core gets the gradients of the policy and (with a shared trunk) the value loss; a norm that
         grows or vanishes there, against the heads', is what the update's ``train/grad_norm/<module>`` logs show.
+
+        :param modules: The policy's child modules by name, with their parameters.
+        :param grad_norms: Each module's norms so far in the update, appended to.
         """
-        for name, module in self.policy.named_children():
-            grads = [p.grad for p in module.parameters() if p.grad is not None]
-            if grads:  # kept as tensors: one read at the end of the update, not one per step
-                grad_norms.setdefault(name, []).append(th.nn.utils.get_total_norm(grads).detach())
+        grads = [[p.grad for p in params if p.grad is not None] for _, params in modules]
+        flat = [g for group in grads for g in group]
+        if not flat:
+            return
+        # One fused norm over every parameter, then per module: a per-module clip_grad-style norm costs more than
+        # the optimizer step on these small models.
+        norms = iter(th._foreach_norm(flat))
+        for (name, _), group in zip(modules, grads, strict=True):
+            if group:  # kept as tensors: one read at the end of the update, not one per step
+                per_param = th.stack([next(norms) for _ in group])
+                grad_norms.setdefault(name, []).append(th.linalg.vector_norm(per_param).detach())
 
     def _row_grad_segments(self) -> int | None:
         # A window row is re-run from its window start: with gradients throughout, or under no_grad before its loss steps.

@@ -95,18 +95,14 @@ def _rope_tables(head_dim: int, base: float, device: th.device) -> tuple[th.Tens
     return _ROPE_TABLES[key]
 
 
-def _swap_halves(x: th.Tensor) -> th.Tensor:
-    x1, x2 = x.chunk(2, dim=-1)
-    return th.cat([x2, x1], dim=-1)
-
-
 def apply_rope(x: th.Tensor, cos: th.Tensor, sin: th.Tensor) -> th.Tensor:
     """
     Rotate ``(B, H, T, hd)`` queries or keys by their positions (rotate-half convention).
 
     With the tables of :func:`rope_angles`, ``[x1, x2] -> [x1 cos - x2 sin, x2 cos + x1 sin]``.
     """
-    return (x * cos + _swap_halves(x) * sin).to(x.dtype)
+    # Rolling by half a head is ``[x2, x1]`` in one op (a chunk and a cat under autograd are two nodes).
+    return (x * cos + x.roll(x.shape[-1] // 2, dims=-1) * sin).to(x.dtype)
 
 
 def attend(q: th.Tensor, k: th.Tensor, v: th.Tensor, mask: th.Tensor, dropout_p: float = 0.0) -> th.Tensor:
@@ -227,7 +223,8 @@ class Block(nn.Module):
         self.attn = CausalSelfAttention(config)
         self.mlp_norm = RMSNorm(config.d_model, config.norm_eps)
         self.mlp = MLP(config)
-        self.resid_dropout = nn.Dropout(config.dropout)
+        # Without dropout the module is not called at all: every call is a node in the update's graph.
+        self.resid_dropout = nn.Dropout(config.dropout) if config.dropout > 0 else nn.Identity()
         gated = config.residual == "gru"
         self.attn_gate = GRUGate(config.d_model) if gated else None
         self.mlp_gate = GRUGate(config.d_model) if gated else None
