@@ -1,4 +1,4 @@
-# Memoryless PPO with the PPO settings and MLP heads of memo_ppo.yml's PointMaze trial entry, for
+# Memoryless PPO with the PPO settings of memo_ppo.yml's trial entries and MLP heads of 64-64, for e.g.
 # `sb3-memo compare --env sb3_memo/MultiGoalPointMazeTrial-v0 --algos memo_ppo ppo --conf-dir benchmarks/memoryless_baseline`
 # (memo_ppo.yml here is a link to the bundled file).
 sb3_memo/MultiGoalPointMazeTrial-v0:
@@ -8,6 +8,20 @@ sb3_memo/MultiGoalPointMazeTrial-v0:
   policy: 'MlpPolicy'
   n_steps: 2048
   batch_size: 2048
+  gae_lambda: 0.95
+  gamma: 0.99
+  n_epochs: 10
+  ent_coef: 0.01
+  learning_rate: !!float 3e-4
+  clip_range: 0.2
+  policy_kwargs: "dict(ortho_init=False, activation_fn=nn.ReLU, net_arch=dict(pi=[64, 64], vf=[64, 64]))"
+
+sb3_memo/DarkKeyToDoorTrial-v0:
+  n_envs: 8
+  n_timesteps: !!float 1e6
+  policy: 'MlpPolicy'
+  n_steps: 1024
+  batch_size: 1024
   gae_lambda: 0.95
   gamma: 0.99
   n_epochs: 10

@@ -223,7 +223,7 @@ class Block(nn.Module):
         self.attn = CausalSelfAttention(config)
         self.mlp_norm = RMSNorm(config.d_model, config.norm_eps)
         self.mlp = MLP(config)
-        # Without dropout the module is not called at all: every call is a node in the update's graph.
+        # Without dropout an identity: a zero-rate dropout is still an op per residual branch and call.
         self.resid_dropout = nn.Dropout(config.dropout) if config.dropout > 0 else nn.Identity()
         gated = config.residual == "gru"
         self.attn_gate = GRUGate(config.d_model) if gated else None
