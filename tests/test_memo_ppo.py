@@ -323,6 +323,24 @@ def test_policy_save_load(tmp_path):
     np.testing.assert_array_equal(policy.predict(obs, deterministic=True)[0], model.predict(obs, deterministic=True)[0])
 
 
+def test_skip_features_is_saved(tmp_path):
+    model = MemoPPO(
+        "MlpPolicy", "CartPole-v1", seed=0, n_steps=16, batch_size=16, policy_kwargs={**tiny_kwargs(), "skip_features": True}
+    )
+    model.learn(32)
+    model.save(tmp_path / "memo")
+    loaded = MemoPPO.load(tmp_path / "memo")
+    assert loaded.policy.skip_features
+    for p, q in zip(model.policy.parameters(), loaded.policy.parameters(), strict=True):
+        assert th.equal(p, q)
+    obs = model.get_env().reset()
+    state = model.policy.initial_state(1)
+    np.testing.assert_array_equal(
+        model.predict(obs, state=state.clone(), deterministic=True)[0],
+        loaded.predict(obs, state=state.clone(), deterministic=True)[0],
+    )
+
+
 def test_live_cache_is_not_saved(tmp_path):
     model = MemoPPO("MlpPolicy", "CartPole-v1", n_steps=16, batch_size=16, seed=0, policy_kwargs=tiny_kwargs())
     model.learn(32)

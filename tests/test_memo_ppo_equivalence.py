@@ -192,6 +192,15 @@ def test_dict_observations_and_separate_critic():
     check_rollouts(model, 2)
 
 
+@pytest.mark.parametrize("prefix", ALL_PREFIXES)
+@pytest.mark.parametrize("shared", [True, False])
+def test_features_skipping_the_memory_are_the_loss_steps_own(prefix, shared):
+    """With ``skip_features``, the heads' features in training are each loss step's own, as when acting."""
+    model = make_model("memo", prefix, shared=shared, policy_extra=dict(skip_features=True))
+    assert model.policy.mlp_extractor.policy_net[0].in_features == 16 + model.policy.features_dim
+    check_rollouts(model, 3)
+
+
 @pytest.mark.parametrize("variant", ["memo", "rmt", "fct"])
 def test_refresh_rebuilds_the_acting_state(variant):
     """After real updates, the refreshed acting state equals one rebuilt from scratch from the history."""

@@ -82,6 +82,9 @@ class MemoActorCriticPolicy(ActorCriticPolicy):
     :param detach_critic_memory: With ``shared_memory=True``, the critic reads the shared trunk's output detached,
         so only the policy and entropy losses train the memory (and the features extractor), as sb3-contrib's
         ``shared_lstm=True`` does: the value head then learns on the actor's memory features at a shared trunk's cost.
+    :param skip_features: The MLP after the memory also reads the features extractor's output of the current step,
+        concatenated to the memory's output, so that the reactive part of a policy need not pass through the memory.
+        Off by default (the paper's heads read the memory only).
     :param inner_episode_flag: Where the observation says that an inner episode starts (a Dict key, such as
         :class:`~sb3_memo.common.wrappers.TrialWrapper`'s ``"episode_start"``, or an index into a flat Box).
         Needed by the no-IEA baseline (``inter_episode_attention=False``) and the paper's FCT positions
@@ -111,8 +114,10 @@ class MemoActorCriticPolicy(ActorCriticPolicy):
         shared_memory: bool = True,
         inner_episode_flag: str | int | None = None,
         detach_critic_memory: bool = False,
+        skip_features: bool = False,
     ) -> None:
         self.memory_config = make_memory_config(memory_kwargs)
+        self.skip_features = skip_features
         if self.memory_config.uses_inner_episodes and inner_episode_flag is None:
             raise ValueError(
                 "inter_episode_attention=False (no-IEA) and fct_positions='paper' need the inner-episode starts: pass "
@@ -166,8 +171,9 @@ class MemoActorCriticPolicy(ActorCriticPolicy):
         self.optimizer = self.optimizer_class(self.parameters(), lr=lr_schedule(1), **self.optimizer_kwargs)
 
     def _build_mlp_extractor(self) -> None:
+        latent_in = self.memory_config.d_model + (int(self.features_dim) if self.skip_features else 0)
         self.mlp_extractor = MlpExtractor(
-            self.memory_config.d_model, net_arch=self.net_arch, activation_fn=self.activation_fn, device=self.device
+            latent_in, net_arch=self.net_arch, activation_fn=self.activation_fn, device=self.device
         )
 
     def _get_constructor_parameters(self) -> dict[str, Any]:
@@ -177,6 +183,7 @@ class MemoActorCriticPolicy(ActorCriticPolicy):
             shared_memory=self.shared_memory,
             inner_episode_flag=self.inner_episode_flag,
             detach_critic_memory=self.detach_critic_memory,
+            skip_features=self.skip_features,
         )
         return data
 
@@ -215,12 +222,14 @@ class MemoActorCriticPolicy(ActorCriticPolicy):
         """
         episode_starts = th.as_tensor(episode_starts, device=self.device).bool().reshape(-1)
         inner = self._inner_starts(obs)
-        x = self.memory_in(self._features(obs, self.pi_features_extractor))
-        trunk = self.memory.step(x, state.pi, episode_starts, inner)
-        trunk_vf = trunk
+        features = self._features(obs, self.pi_features_extractor)
+        trunk = self.memory.step(self.memory_in(features), state.pi, episode_starts, inner)
+        features_vf, trunk_vf = features, trunk
         if self.critic_memory is not None:
-            x_vf = self.critic_memory_in(self._features(obs, self.vf_features_extractor))
-            trunk_vf = self.critic_memory.step(x_vf, state.vf, episode_starts, inner)
+            features_vf = self._features(obs, self.vf_features_extractor)
+            trunk_vf = self.critic_memory.step(self.critic_memory_in(features_vf), state.vf, episode_starts, inner)
+        if self.skip_features:
+            trunk, trunk_vf = th.cat([trunk, features], dim=-1), th.cat([trunk_vf, features_vf], dim=-1)
         latent_pi = self.mlp_extractor.forward_actor(trunk) if actor else None
         latent_vf = self.mlp_extractor.forward_critic(trunk_vf) if critic else None
         return latent_pi, latent_vf
@@ -377,15 +386,15 @@ class MemoActorCriticPolicy(ActorCriticPolicy):
             paths.append((self.critic_memory, self.critic_memory_in, self.vf_features_extractor))
         return paths
 
-    def _row_tokens(self, obs: PyTorchObs, memory_in: nn.Linear, extractor: BaseFeaturesExtractor) -> th.Tensor:
-        """``(R, T, *obs)`` row observations to ``(R, T, d_model)`` memory input tokens."""
+    def _row_features(self, obs: PyTorchObs, extractor: BaseFeaturesExtractor) -> th.Tensor:
+        """``(R, T, *obs)`` row observations to ``(R, T, features_dim)`` features."""
         first = next(iter(obs.values())) if isinstance(obs, dict) else obs
         R, T = first.shape[:2]
         if isinstance(obs, dict):
             flat = {key: value.reshape(R * T, *value.shape[2:]) for key, value in obs.items()}
         else:
             flat = obs.reshape(R * T, *obs.shape[2:])
-        return memory_in(self._features(flat, extractor)).reshape(R, T, -1)
+        return self._features(flat, extractor).reshape(R, T, -1)
 
     def fix_segment_lengths(self) -> list[int]:
         """
@@ -483,10 +492,15 @@ class MemoActorCriticPolicy(ActorCriticPolicy):
         trunks = []
         for i, (core, memory_in, extractor) in enumerate(self._memory_paths()):
             init = None if rows.init_state is None else rows.init_state[i]
-            x = self._row_tokens(rows.observations, memory_in, extractor)
+            features = self._row_features(rows.observations, extractor)
             plans = rows.plans.setdefault(i, {})
             s = None if self.update_segment_lengths is None else self.update_segment_lengths[i]
-            trunks.append(self._trunk_rows(core, x, rows, init, self._inner_starts(rows.observations), plans, s))
+            trunk = self._trunk_rows(core, memory_in(features), rows, init, self._inner_starts(rows.observations), plans, s)
+            if self.skip_features:  # the loss steps' features, row by row as the trunk gives them
+                t = th.arange(features.shape[1], device=features.device)
+                loss_steps = (t >= rows.loss_start[:, None]) & (t < rows.lengths[:, None])
+                trunk = th.cat([trunk, features[loss_steps]], dim=-1)
+            trunks.append(trunk)
         trunk_vf = trunks[0].detach() if self.detach_critic_memory else trunks[-1]
         latent_pi, latent_vf = self.mlp_extractor.forward_actor(trunks[0]), self.mlp_extractor.forward_critic(trunk_vf)
         distribution = self._get_action_dist_from_latent(latent_pi)
@@ -507,7 +521,7 @@ class MemoActorCriticPolicy(ActorCriticPolicy):
         self.set_training_mode(False)
         states = []
         for i, (core, memory_in, extractor) in enumerate(self._memory_paths()):
-            x = self._row_tokens(obs, memory_in, extractor)
+            x = memory_in(self._row_features(obs, extractor))
             inner = self._inner_starts(obs)
             init = None if init_state is None else init_state[i]
             states.append(
