@@ -146,9 +146,12 @@ sb3_memo/TMaze1000-v0:
                        memory_kwargs=dict(variant='memo', d_model=64, n_layers=1, n_heads=4, d_ff=128, l_seg=64, l_sum=4))"
 
 # Dark-Key-To-Door in 500-step trials (the paper's key-door task; the paper trains with AMAGO for ~40M steps,
-# l_seg 256 / l_sum 32 at 4 layers). CPU-sized: 2 layers, l_seg 64, l_sum 8 (8x compression, as the paper), the
+# l_seg 256 / l_sum 32 at 4 layers). CPU-sized: 1 layer, l_seg 64, l_sum 8 (8x compression, as the paper), the
 # default recipe (train_prefix "window") with rows of up to 1024 steps. Budget 1e6 steps (the issue's target budget).
-# Measured results and run times: docs/guide/learning_log.md, "Dark-Key-To-Door".
+# 1 layer since 2026-12-17 (2 before: 5.15 at 1M, one seed). `sb3-memo compare --env sb3_memo/DarkKeyToDoorTrial-v0
+# --algos memo_ppo --seeds 3` (1M, 2026-12-17, 955 s): final trial return 8.4, 7.0, 8.2 (IQM 7.87), no in-context
+# gain; 459-489 s per run. A memoryless PPO scores 6.65, 8.2, 14.5 there. Every run: docs/guide/learning_log.md,
+# "Dark-Key-To-Door".
 sb3_memo/DarkKeyToDoorTrial-v0:
   n_envs: 8
   n_timesteps: !!float 1e6
@@ -162,7 +165,7 @@ sb3_memo/DarkKeyToDoorTrial-v0:
   learning_rate: !!float 3e-4
   clip_range: 0.2
   policy_kwargs: "dict(ortho_init=False, activation_fn=nn.ReLU, net_arch=dict(pi=[64], vf=[64]),
-                       memory_kwargs=dict(variant='memo', d_model=64, n_layers=2, n_heads=4, d_ff=128, l_seg=64, l_sum=8))"
+                       memory_kwargs=dict(variant='memo', d_model=64, n_layers=1, n_heads=4, d_ff=128, l_seg=64, l_sum=8))"
 
 # Multi-goal PointMaze in 2000-step trials (the paper's ExtObjNav at CPU scale). Not tuned yet; l_seg 128,
 # l_sum 16 (8x compression), rows of up to 2048 steps, the default recipe. `sb3-memo compare --algos memo_ppo ppo

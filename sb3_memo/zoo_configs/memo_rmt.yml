@@ -112,7 +112,7 @@ sb3_memo/DarkKeyToDoorTrial-v0:
   learning_rate: !!float 3e-4
   clip_range: 0.2
   policy_kwargs: "dict(ortho_init=False, activation_fn=nn.ReLU, net_arch=dict(pi=[64], vf=[64]),
-                       memory_kwargs=dict(variant='rmt', d_model=64, n_layers=2, n_heads=4, d_ff=128, l_seg=64, l_sum=8))"
+                       memory_kwargs=dict(variant='rmt', d_model=64, n_layers=1, n_heads=4, d_ff=128, l_seg=64, l_sum=8))"
 
 # As memo_ppo.yml's sb3_memo/MultiGoalPointMazeTrial-v0 entry, with variant 'rmt'. Not tuned yet.
 sb3_memo/MultiGoalPointMazeTrial-v0:
