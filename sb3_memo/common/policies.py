@@ -438,8 +438,6 @@ class MemoActorCriticPolicy(ActorCriticPolicy):
         elif init_state is None and k is not None:  # from the segment boundary k segments before the loss steps
             grad_start = th.clamp(rows.loss_start // s - k, min=0) * s
         if int(grad_start.max()) == 0:
-            t = th.arange(T, device=x.device)
-            loss_steps = (t >= rows.loss_start[:, None]) & (t < rows.lengths[:, None])
             return core.forward_trials(
                 x,
                 rows.lengths,
@@ -447,7 +445,7 @@ class MemoActorCriticPolicy(ActorCriticPolicy):
                 inner_episode_starts=inner,
                 segment_length=s,
                 plan_cache=plans,
-                select=loss_steps,
+                select=rows.loss_steps(T),
             )[0]
         with th.no_grad():
             _, prefix_state = core.forward_trials(
@@ -497,9 +495,7 @@ class MemoActorCriticPolicy(ActorCriticPolicy):
             s = None if self.update_segment_lengths is None else self.update_segment_lengths[i]
             trunk = self._trunk_rows(core, memory_in(features), rows, init, self._inner_starts(rows.observations), plans, s)
             if self.skip_features:  # the loss steps' features, row by row as the trunk gives them
-                t = th.arange(features.shape[1], device=features.device)
-                loss_steps = (t >= rows.loss_start[:, None]) & (t < rows.lengths[:, None])
-                trunk = th.cat([trunk, features[loss_steps]], dim=-1)
+                trunk = th.cat([trunk, features[rows.loss_steps(features.shape[1])]], dim=-1)
             trunks.append(trunk)
         trunk_vf = trunks[0].detach() if self.detach_critic_memory else trunks[-1]
         latent_pi, latent_vf = self.mlp_extractor.forward_actor(trunks[0]), self.mlp_extractor.forward_critic(trunk_vf)

@@ -69,6 +69,11 @@ class MemoRows:
     def n_loss_steps(self) -> int:
         return int((self.lengths - self.loss_start).sum())
 
+    def loss_steps(self, width: int) -> th.Tensor:
+        """``(R, width)`` bool: each row's loss steps, in the row order the training path returns outputs in."""
+        t = th.arange(width, device=self.lengths.device)
+        return (t >= self.loss_start[:, None]) & (t < self.lengths[:, None])
+
 
 class MemoRolloutBufferSamples(NamedTuple):
     """
