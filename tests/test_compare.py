@@ -409,12 +409,46 @@ def test_sigterm_stops_the_runs_and_records_them_as_interrupted(conf_dir, tmp_pa
 
 def test_icl_curves_keep_the_episode_indices_most_trials_reached():
     """Episode 11 reached by 1 trial of 20 is noise, not an in-context gain: the plotted curve stops before it."""
-    from sb3_memo.compare.plots import common_episodes
+    from sb3_memo.compare import common_episodes
 
     curve = {"n_trials": [20, 20, 12, 10, 9, 1], "return": [0.4, 0.5, 0.6, 0.7, 0.9, 2.0], "success": [0, 0, 0, 0, 0, 1]}
     cut = common_episodes(curve)
     assert cut["n_trials"] == [20, 20, 12, 10] and cut["return"] == [0.4, 0.5, 0.6, 0.7] and len(cut["success"]) == 4
     assert common_episodes({"return": [1.0]}) == {"return": [1.0]}
+
+
+def test_in_context_gain_is_the_later_episodes_against_the_first():
+    from sb3_memo.compare import in_context_gain
+
+    # Episodes 2-4 (reached by at least half of the 20 trials) against episode 1; index 5 (1 trial) is left out.
+    curve = {"n_trials": [20, 20, 12, 10, 1], "return": [0.4, 0.5, 0.6, 1.0, 2.0], "success": [0.2, 0.2, 0.2, 0.2, 1.0]}
+    assert in_context_gain(curve) == pytest.approx(0.7 - 0.4)
+    assert in_context_gain(curve, "success") == pytest.approx(0.0)
+    assert in_context_gain({"n_trials": [20, 20], "return": [0.9, 0.3]}) == pytest.approx(-0.6)  # a loss is kept
+    assert in_context_gain(curve, "spl") is None  # not reported
+    assert in_context_gain({"n_trials": [20, 3], "return": [0.4, 1.0]}) is None  # one common episode: no gain
+    assert in_context_gain(None) is None
+
+
+def test_summary_reports_the_final_models_in_context_gain_per_seed(tmp_path):
+    """Trial envs: the summary holds each seed's gain of its final evaluation, and the table shows it."""
+    from rich.console import Console
+
+    runs = [record("memo_ppo", seed, [0.5, 0.7]) for seed in (0, 1, 2)]
+    for run, first, later in zip(runs, (0.2, 0.3, 0.4), (0.8, 0.3, 0.1), strict=True):
+        run["evaluations"][-1]["icl"] = {"n_trials": [10, 10, 10], "return": [first, later, later]}
+    runs[0]["evaluations"][0]["icl"] = {"n_trials": [10, 10], "return": [0.0, 5.0]}  # not the final: not counted
+    summary = compare.summarize(runs, ["memo_ppo"], timesteps=200, threshold=None)
+    gain = summary["memo_ppo"]["icl_gain"]
+    assert gain["return"]["values"] == pytest.approx([0.6, 0.0, -0.3]) and gain["success"] is None
+    console = Console(width=400, record=True)
+    console.print(compare.summary_table(summary, "sb3_memo/TMaze50Trial-v0", 3, 200))
+    text = console.export_text()
+    assert "in-context gain per seed" in text and "0.60, 0.00, -0.30" in text
+    plain = compare.summarize([record("memo_ppo", 0, [0.5, 0.7])], ["memo_ppo"], timesteps=200, threshold=None)
+    console = Console(width=400, record=True)
+    console.print(compare.summary_table(plain, "sb3_memo/TMaze50-v0", 1, 200))
+    assert "in-context gain" not in console.export_text()  # not a trial env
 
 
 def test_run_all_works_off_the_main_thread():

@@ -125,6 +125,43 @@ def icl_curve(trials: list[list[dict[str, Any]]], metrics: Sequence[str] = ICL_M
     return curve
 
 
+def common_episodes(curve: dict[str, Any]) -> dict[str, Any]:
+    """
+    ``curve`` cut to the episode indices that at least half of its trials reached.
+
+    Later indices are reached only by the trials whose episodes were short, often one or two of them: their mean
+    is noise and would read as an in-context gain (or loss) that is not there.
+
+    :param curve: An in-context-learning curve (:func:`icl_curve`).
+    :return: The cut curve (``curve`` itself when it has no ``n_trials``).
+    """
+    counts = curve.get("n_trials")
+    if not counts:
+        return curve
+    keep = sum(1 for n in counts if n >= counts[0] / 2)
+    return {k: (v[:keep] if isinstance(v, list) else v) for k, v in curve.items()}
+
+
+def in_context_gain(curve: dict[str, Any] | None, metric: str = "return") -> float | None:
+    """
+    How much the later episodes of a trial beat its first: the mean of ``metric`` over episode indices ``2..K``
+    minus its value at the first episode, where ``K`` is the last index that at least half of the trials reached
+    (:func:`common_episodes`).
+
+    A memoryless policy has no gain in expectation; a policy that learns in context has a positive one.
+
+    :param curve: An in-context-learning curve (:func:`icl_curve`), or ``None``.
+    :param metric: The metric (``"return"``, ``"success"`` or ``"spl"``).
+    :return: The gain, or ``None`` when the curve has fewer than two such episodes with the metric.
+    """
+    if not curve:
+        return None
+    values = [v for v in common_episodes(curve).get(metric) or [] if v is not None]
+    if len(values) < 2:
+        return None
+    return float(np.mean(values[1:]) - values[0])
+
+
 def evaluate_episodes(
     model: Any,
     env: gym.Env | VecEnv,

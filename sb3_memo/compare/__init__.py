@@ -21,7 +21,7 @@ Top to bottom, one module each:
 """
 
 from sb3_memo.common.callbacks import evaluate_episodes as evaluate
-from sb3_memo.common.callbacks import icl_curve
+from sb3_memo.common.callbacks import common_episodes, icl_curve, in_context_gain
 from sb3_memo.compare.cli import add_arguments, main
 from sb3_memo.compare.plan import (
     DEFAULT_THRESHOLDS,
@@ -95,6 +95,7 @@ __all__ = [
     "acting_config",
     "add_arguments",
     "attach_checkpoints",
+    "common_episodes",
     "config_entry",
     "config_path",
     "describe_default",
@@ -107,6 +108,7 @@ __all__ = [
     "finished_in",
     "finished_runs",
     "icl_curve",
+    "in_context_gain",
     "machine_info",
     "main",
     "make_eval_callback",

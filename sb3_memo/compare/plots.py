@@ -15,7 +15,7 @@ from typing import Any
 
 import numpy as np
 
-from sb3_memo.common.callbacks import ICL_METRICS
+from sb3_memo.common.callbacks import ICL_METRICS, common_episodes
 from sb3_memo.compare.report import done_runs
 
 
@@ -90,23 +90,6 @@ def _icl_axes(plt: Any, metrics: list[str], title: str) -> tuple[Any, Any]:
         ax.grid(alpha=0.3)
     fig.suptitle(title)
     return fig, axes[0]
-
-
-def common_episodes(curve: dict[str, Any]) -> dict[str, Any]:
-    """
-    ``curve`` cut to the episode indices that at least half of its trials reached.
-
-    Later indices are reached only by the trials whose episodes were short, often one or two of them: their mean
-    is noise and would read as an in-context gain (or loss) that is not there.
-
-    :param curve: An in-context-learning curve (:func:`~sb3_memo.common.callbacks.icl_curve`).
-    :return: The cut curve (``curve`` itself when it has no ``n_trials``).
-    """
-    counts = curve.get("n_trials")
-    if not counts:
-        return curve
-    keep = sum(1 for n in counts if n >= counts[0] / 2)
-    return {k: (v[:keep] if isinstance(v, list) else v) for k, v in curve.items()}
 
 
 def _icl_metrics(curves: list[dict[str, Any]]) -> list[str]:

@@ -5,7 +5,9 @@ plotting scripts read (:func:`write_outputs`).
 
 The summary holds, per algorithm, the mean ± sample std over seeds, the IQM with its bootstrap interval
 (:func:`~sb3_memo.common.stats.seed_summary`) and the per-seed values of the eval return, success and SPL where the
-env reports them, at fixed checkpoints and at the end; env-steps to a threshold; env-steps/s; wall time; peak RSS.
+env reports them, at fixed checkpoints and at the end; for trial envs, the final models' in-context gain (later episodes
+of a trial against the first, :func:`~sb3_memo.common.callbacks.in_context_gain`); env-steps to a threshold;
+env-steps/s; wall time; peak RSS.
 """
 
 from __future__ import annotations
@@ -20,6 +22,7 @@ from typing import Any
 
 import numpy as np
 
+from sb3_memo.common.callbacks import ICL_METRICS, in_context_gain
 from sb3_memo.common.stats import seed_summary
 
 CHECKPOINTS = (0.25, 0.5, 0.75)  # fractions of the budget reported beside the final evaluation
@@ -49,9 +52,10 @@ def summarize(runs: list[dict[str, Any]], algos: Sequence[str], timesteps: int, 
     :param algos: Algorithms, in the order to report.
     :param timesteps: The budget (checkpoints are fractions of it).
     :param threshold: Eval return counted as solved (``None``: no env-steps-to-threshold).
-    :return: ``{algo: {...}}`` with ``final``, ``checkpoints``, ``success``, ``spl``, ``steps_to_threshold``,
-        ``env_steps_per_s``, ``wall_s``, ``peak_rss_mb`` and ``streaming`` (mean/std/n dicts, ``None`` where no run
-        reports the value).
+    :return: ``{algo: {...}}`` with ``final``, ``checkpoints``, ``success``, ``spl``, ``icl_gain`` (the final
+        models' in-context gain per metric: ``{"return": ..., "success": ..., "spl": ...}``, trial envs only),
+        ``steps_to_threshold``, ``env_steps_per_s``, ``wall_s``, ``peak_rss_mb`` and ``streaming`` (mean/std/n dicts,
+        ``None`` where no run reports the value).
     """
     summary: dict[str, Any] = {}
     for algo in algos:
@@ -79,6 +83,7 @@ def summarize(runs: list[dict[str, Any]], algos: Sequence[str], timesteps: int, 
             "final": seed_summary([e["return_mean"] for e in finals]),
             "success": seed_summary([e.get("success") for e in finals]),
             "spl": seed_summary([e.get("spl") for e in finals]),
+            "icl_gain": {m: seed_summary([in_context_gain(e.get("icl"), m) for e in finals]) for m in ICL_METRICS},
             "checkpoints": checkpoints,
             "steps_to_threshold": {
                 "threshold": threshold,
@@ -162,6 +167,9 @@ def summary_table(summary: dict[str, Any], env_id: str, seeds: int, timesteps: i
         table.add_column("success", justify="right")
     if show_spl:
         table.add_column("SPL", justify="right")
+    show_gain = any(s.get("icl_gain", {}).get("return") is not None for s in summary.values())
+    if show_gain:
+        table.add_column("in-context gain per seed", justify="right")
     threshold = reference["steps_to_threshold"]["threshold"]
     table.add_column(f"steps to {threshold:g}" if threshold is not None else "steps to threshold", justify="right")
     for column in ("env-steps/s", "wall s/run", "peak RSS MB"):
@@ -173,6 +181,8 @@ def summary_table(summary: dict[str, Any], env_id: str, seeds: int, timesteps: i
             row.append(_pm(s["success"], ".2f"))
         if show_spl:
             row.append(_pm(s["spl"], ".2f"))
+        if show_gain:
+            row.append(_per_seed(s.get("icl_gain", {}).get("return"), ".2f"))
         hit = s["steps_to_threshold"]
         if threshold is None:
             row.append("—")
