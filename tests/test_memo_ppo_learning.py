@@ -48,6 +48,7 @@ class CueRecall(gym.Env):
         return self._obs(), 0.0, False, False, {}
 
 
+SEEDS = (0, 1, 2)
 RECALL = dict(n_steps=56, batch_size=112, n_epochs=8, learning_rate=1e-3, ent_coef=0.01, seed=0)
 
 
@@ -58,23 +59,28 @@ def score(model) -> float:
 
 @pytest.mark.parametrize("train_prefix", ["window", "grad", "state"])
 def test_memo_ppo_solves_cue_recall_where_memoryless_ppo_cannot(train_prefix):
+    """A majority of 3 seeds learns the recall (a seed's float rounding, and so its run, differs between CPUs)."""
     memory = dict(d_model=32, n_layers=1, n_heads=2, d_ff=64, l_seg=8, l_sum=2)  # delay 12 > l_seg: needs a summary
-    memo = MemoPPO(
-        "MlpPolicy",
-        make_vec_env(CueRecall, n_envs=8, seed=0),
-        train_prefix=train_prefix,
-        policy_kwargs=dict(memory_kwargs=memory, net_arch=[32]),
-        **RECALL,
-    )
-    memo.learn(9_000)
     memoryless = PPO("MlpPolicy", make_vec_env(CueRecall, n_envs=8, seed=0), policy_kwargs=dict(net_arch=[32]), **RECALL)
     memoryless.learn(9_000)
     assert score(memoryless) < 0.62  # chance is 0.5 (std of the 200-episode mean: 0.035)
-    assert score(memo) > 0.9
+    scores: list[float] = []
+    for seed in SEEDS:
+        memo = MemoPPO(
+            "MlpPolicy",
+            make_vec_env(CueRecall, n_envs=8, seed=0),
+            train_prefix=train_prefix,
+            policy_kwargs=dict(memory_kwargs=memory, net_arch=[32]),
+            **{**RECALL, "seed": seed},
+        )
+        memo.learn(9_000)
+        scores.append(score(memo))
+        if sum(s > 0.9 for s in scores) >= 2 or sum(s <= 0.9 for s in scores) >= 2:
+            break  # the majority is decided
+    assert sum(s > 0.9 for s in scores) >= 2, scores
 
 
 # ---------------------------------------------------------------------- slow: 3 seeds, a majority must learn
-SEEDS = (0, 1, 2)
 
 
 def _on_seeds(train, seeds=SEEDS) -> list[float]:

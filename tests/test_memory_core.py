@@ -142,7 +142,9 @@ def test_state_select_copy_pickle_and_device(variant):
     expected = _drive(model, state, more)
     for c in copies:
         th.testing.assert_close(_drive(model, c, more), expected, atol=0, rtol=0)
-    th.testing.assert_close(_drive(model, sub, more[[2, 0]]), expected[[2, 0]], atol=0, rtol=0)
+    # A batch of two may round differently from a batch of three (the kernels are chosen by shape and CPU);
+    # a wrong or stale row would differ by far more than this.
+    th.testing.assert_close(_drive(model, sub, more[[2, 0]]), expected[[2, 0]], atol=1e-6, rtol=0)
 
 
 @pytest.mark.parametrize("variant", ["memo", "rmt", "fct"])
