@@ -430,7 +430,7 @@ def test_in_context_gain_is_the_later_episodes_against_the_first():
     assert in_context_gain(None) is None
 
 
-def test_summary_reports_the_final_models_in_context_gain_per_seed(tmp_path):
+def test_summary_reports_the_final_models_in_context_gain_per_seed():
     """Trial envs: the summary holds each seed's gain of its final evaluation, and the table shows it."""
     from rich.console import Console
 
