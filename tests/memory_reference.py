@@ -17,18 +17,23 @@ def _run_plain(model: MemoTransformer, tokens: th.Tensor, positions: th.Tensor, 
     return model._run(tokens[None], positions[None], mask[None, None], kvs)[0]
 
 
-def reference_rerun(model: MemoTransformer, row: th.Tensor, seg_len: int) -> th.Tensor:
+def reference_rerun(model: MemoTransformer, row: th.Tensor, seg_len: int | list[int]) -> th.Tensor:
     """
     Memo/RMT as in the paper and the official code: every segment re-runs ``[P_i ; X_i ; Q]`` from
     scratch with a plain causal mask and positions ``arange``; ``P_{i+1} = [P_i ; S_i]`` (memo)
-    or ``S_i`` (rmt). No KV is carried.
+    or ``S_i`` (rmt). No KV is carried. ``seg_len`` may list the lengths of the first segments (the last
+    one repeats).
     """
     cfg = model.config
     prefix = row.new_zeros(0, row.shape[-1])
     outs = []
-    for a in range(0, len(row), seg_len):
-        seg = row[a : a + seg_len]
-        full = len(seg) == seg_len
+    lengths = [seg_len] if isinstance(seg_len, int) else list(seg_len)
+    a, i = 0, 0
+    while a < len(row):
+        length = lengths[min(i, len(lengths) - 1)]
+        seg = row[a : a + length]
+        a, i = a + length, i + 1
+        full = len(seg) == length
         tokens = th.cat([prefix, seg] + ([model.summary_queries] if full else []))
         causal = th.ones(len(tokens), len(tokens), dtype=th.bool).tril()
         out = _run_plain(model, tokens, th.arange(len(tokens)), causal)

@@ -126,6 +126,32 @@ def test_continuing_a_state_built_at_a_longer_segment_length(name):
         th.testing.assert_close(ys[b, : T - cut[b]], expected, atol=TOL, rtol=0)
 
 
+@pytest.mark.parametrize("name", ["memo", "rmt", "memo-gru"])
+@pytest.mark.parametrize("rest", [4, 7])
+def test_continuing_a_state_at_another_segment_length(name, rest):
+    """
+    Rows continued from a state built at segment length 6 with ``segment_length=rest`` and
+    ``state_segment_length=6`` (MemoPPO's ``reuse_prefix``, under segment randomisation): the segment the state
+    left open closes at 6 observations, the segments after it at ``rest``, as in the reference with those
+    segment lengths.
+    """
+    from memory_reference import reference_rerun
+
+    model = make_model(**VARIANTS[name])
+    x, _, _ = make_stream()
+    first = 6
+    cut = th.tensor([8, 15, 3])  # 2, 3 and 3 observations into an open segment
+    width = int((T - cut).max())
+    head = x[:, : int(cut.max())]
+    tail = th.stack([th.cat([x[b, cut[b] :], x.new_zeros(width - (T - cut[b]), 16)]) for b in range(3)])
+    _, state = model.forward_trials(head, cut, segment_length=first, return_state=True)
+    ys, _ = model.forward_trials(tail, T - cut, state=state, segment_length=rest, state_segment_length=first)
+    for b in range(3):
+        closed = int(cut[b]) // first + 1  # the segments of 6, the open one included
+        expected = reference_rerun(model, x[b], [first] * closed + [rest])[cut[b] :]
+        th.testing.assert_close(ys[b, : T - cut[b]], expected, atol=TOL, rtol=0)
+
+
 @pytest.mark.parametrize("name", list(VARIANTS))
 def test_continuing_from_a_state_and_rebuilding_it(name):
     """Rows that start mid-trial from a state (mid-segment, ragged), and the rebuilt acting state."""

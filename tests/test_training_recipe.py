@@ -253,3 +253,100 @@ def test_refresh_builds_the_window_states_the_update_would_rebuild(window):
     # The acting state continued from the window states equals the acting state rebuilt in one pass.
     ongoing = [e for e in range(model.n_envs) if not model._last_episode_starts[e]]
     assert_states_act_alike(model, ongoing, model._last_lstm_states.select(ongoing), model.rebuild_state(ongoing))
+
+
+REUSE_RECIPES = [
+    ("window", dict(prefix_grad_segments=1, window_grad=False)),
+    ("no_grad", {}),
+    ("grad", dict(prefix_grad_segments=1)),
+]
+
+
+def count_prefix_runs(model: MemoPPO) -> list[int]:
+    """Count the memory core's prefix runs (no graph, a state returned) from now on."""
+    core, runs = model.policy.memory, [0]
+    forward = core.forward_trials
+
+    def counted(*args, **kwargs):
+        runs[0] += int(kwargs.get("return_state", False) and not th.is_grad_enabled() and core.training)
+        return forward(*args, **kwargs)
+
+    core.forward_trials = counted
+    return runs
+
+
+def epoch_outputs(model: MemoPPO, segment: int) -> tuple[th.Tensor, th.Tensor]:
+    """Log-probs and values of the first minibatch, as an epoch of the update computes them."""
+    model.policy.update_segment_lengths = [segment]
+    batch = next(model.rollout_buffer.get(model.batch_size))
+    values, log_prob, _ = model.policy.evaluate_actions(batch.observations, discrete(model, batch.actions), batch.lstm_states)
+    return log_prob.detach(), values.detach().flatten()
+
+
+@pytest.mark.parametrize(("prefix", "kwargs"), REUSE_RECIPES)
+def test_reuse_prefix_runs_the_prefix_once_per_minibatch(prefix, kwargs):
+    """
+    ``reuse_prefix`` gives the first epoch's outputs unchanged, then continues later epochs from that epoch's
+    prefix state: its weights, and its segment length for the segment it left open (the later epochs draw another).
+    A change to the heads reaches both alike; a change to the memory core only reaches the prefix that is re-run.
+    """
+    models = []
+    for reuse in (False, True):  # each built and collected from the same seed
+        models.append(make_model(prefix, seg_jitter=0.5, reuse_prefix=reuse, **kwargs))
+        collect(models[-1], 3)
+        models[-1].policy.set_training_mode(True)
+    np.testing.assert_array_equal(models[0].rollout_buffer.actions, models[1].rollout_buffer.actions)
+    runs = [count_prefix_runs(model) for model in models]
+    first = [epoch_outputs(model, 6) for model in models]
+    th.testing.assert_close(first[1], first[0], atol=TOL, rtol=0)
+    assert runs[0][0] == runs[1][0] == 1
+
+    for model in models:  # the heads only: the prefix is the same either way
+        with th.no_grad():
+            model.policy.action_net.weight.mul_(2.0)
+    heads = [epoch_outputs(model, 6) for model in models]
+    th.testing.assert_close(heads[1], heads[0], atol=TOL, rtol=0)
+    assert (heads[0][0] - first[0][0]).abs().max() > 1e-3
+    assert runs[0][0] == 2 and runs[1][0] == 1
+
+    for model in models:  # the memory core: only the re-run prefix sees it
+        with th.no_grad():
+            model.policy.memory.blocks[0].attn.qkv.weight.mul_(1.5)
+    core = [epoch_outputs(model, 6) for model in models]
+    assert (core[1][0] - core[0][0]).abs().max() > 1e-4
+    assert runs[0][0] == 3 and runs[1][0] == 1
+
+    # Another segment length for the rest: the reused prefix's open segment still closes at its own 6 steps.
+    other = epoch_outputs(models[1], 5)
+    assert runs[1][0] == 1 and th.isfinite(other[0]).all()
+    assert (other[0] - core[1][0]).abs().max() > 1e-6
+
+
+def test_reuse_prefix_resets_every_update():
+    """``learn`` runs the prefix once per update and memory core with ``reuse_prefix``, ``n_epochs`` times without."""
+    counts = []
+    for reuse in (False, True):
+        model = make_model("window", prefix_grad_segments=1, window_grad=False, reuse_prefix=reuse, n_epochs=3)
+        collect(model, 2)
+        model._advance_history()
+        model.refresh_memory()
+        runs = count_prefix_runs(model)
+        model.learn(2 * N_STEPS * 2, reset_num_timesteps=False)  # two updates of one minibatch each
+        counts.append(runs[0])
+    assert counts == [6, 2]
+
+
+@pytest.mark.parametrize(
+    ("prefix", "kwargs"), [("window", {}), ("state", {}), ("grad", {}), ("window", dict(prefix_grad_segments=2))]
+)
+def test_reuse_prefix_needs_a_prefix_without_gradients(prefix, kwargs):
+    with pytest.raises(ValueError, match="reuse_prefix=True reuses the part of a row that runs without gradients"):
+        make_model(prefix, reuse_prefix=True, **kwargs)
+
+
+def test_reuse_prefix_survives_save_and_load(tmp_path):
+    model = make_model("no_grad", reuse_prefix=True)
+    model.learn(N_STEPS * 2)
+    model.save(tmp_path / "model")
+    loaded = MemoPPO.load(tmp_path / "model", env=model.get_env())
+    assert loaded.reuse_prefix is True and loaded.rollout_buffer.reuse_prefix is True

@@ -176,6 +176,7 @@ class TrialRowsMixin:
         prefix_grad_segments: int | None = None,
         gae_boundary: str = "trial",
         initial_state: Callable[[int], ActorCriticStates] | None = None,
+        reuse_prefix: bool = False,
     ) -> None:
         if prefix not in PREFIX_MODES:
             raise ValueError(f"Unknown prefix mode {prefix!r}: use one of {PREFIX_MODES}.")
@@ -191,6 +192,7 @@ class TrialRowsMixin:
         # no_grad is a whole prefix without gradients
         self.prefix_grad_segments = 0 if prefix == "no_grad" else prefix_grad_segments
         self.initial_state = initial_state
+        self.reuse_prefix = reuse_prefix
 
     def reset(self) -> None:
         super().reset()
@@ -437,6 +439,7 @@ class TrialRowsMixin:
             loss_start=self.to_torch(np.array(loss_start)).long(),
             init_state=init_state,
             prefix_grad_segments=self.prefix_grad_segments,
+            reuse_prefix=self.reuse_prefix,
         )
         n = len(t_idx)
         return MemoRolloutBufferSamples(
@@ -487,6 +490,8 @@ class MemoRolloutBuffer(TrialRowsMixin, RolloutBuffer):
         :meth:`~TrialRowsMixin.mark_inner_episode_ends` (see ``MemoPPO``).
     :param initial_state: ``n -> ActorCriticStates``, the empty state of ``n`` rows (the policy's
         ``initial_state``), which ``"state"`` and ``"window"`` rows fill with the states they continue.
+    :param reuse_prefix: Minibatches run the part of their rows without gradients once, in the first epoch that
+        samples them, and reuse it in later epochs (see ``MemoPPO``).
     """
 
 
@@ -507,6 +512,7 @@ class DictMemoRolloutBuffer(TrialRowsMixin, DictRolloutBuffer):
     :param prefix_grad_segments: See :class:`MemoRolloutBuffer`.
     :param gae_boundary: See :class:`MemoRolloutBuffer`.
     :param initial_state: See :class:`MemoRolloutBuffer`.
+    :param reuse_prefix: See :class:`MemoRolloutBuffer`.
     """
 
 

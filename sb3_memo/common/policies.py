@@ -427,36 +427,48 @@ class MemoActorCriticPolicy(ActorCriticPolicy):
         inner: th.Tensor | None,
         plans: dict,
         segment_length: int | None = None,
+        prefix_cache: dict | None = None,
     ) -> th.Tensor:
-        """Re-run rows of tokens through ``core``; return the outputs at the loss steps, ``(N, d_model)``."""
+        """
+        Re-run rows of tokens through ``core``; return the outputs at the loss steps, ``(N, d_model)``.
+
+        With ``prefix_cache`` (``reuse_prefix``), the part of the rows without gradients is run once and kept there;
+        later calls continue from it, at its segment length for the segment it left open.
+        """
         R, T, _ = x.shape
         s = segment_length if segment_length is not None else core.draw_segment_length()
-        k = rows.prefix_grad_segments
-        grad_start = th.zeros_like(rows.lengths)
-        if k == 0:  # the whole prefix under no_grad (after init_state, if any)
-            grad_start = rows.loss_start.clone()
-        elif init_state is None and k is not None:  # from the segment boundary k segments before the loss steps
-            grad_start = th.clamp(rows.loss_start // s - k, min=0) * s
-        if int(grad_start.max()) == 0:
-            return core.forward_trials(
-                x,
-                rows.lengths,
-                state=init_state,
-                inner_episode_starts=inner,
-                segment_length=s,
-                plan_cache=plans,
-                select=rows.loss_steps(T),
-            )[0]
-        with th.no_grad():
-            _, prefix_state = core.forward_trials(
-                x.detach(),
-                grad_start,
-                state=init_state,
-                inner_episode_starts=inner,
-                segment_length=s,
-                return_state=True,
-                plan_cache=plans,
-            )
+        if prefix_cache:
+            grad_start, prefix_s, prefix_state = prefix_cache["prefix"]
+        else:
+            k = rows.prefix_grad_segments
+            grad_start, prefix_s, prefix_state = th.zeros_like(rows.lengths), s, None
+            if k == 0:  # the whole prefix under no_grad (after init_state, if any)
+                grad_start = rows.loss_start.clone()
+            elif init_state is None and k is not None:  # from the segment boundary k segments before the loss steps
+                grad_start = th.clamp(rows.loss_start // s - k, min=0) * s
+            if int(grad_start.max()) == 0:
+                return core.forward_trials(
+                    x,
+                    rows.lengths,
+                    state=init_state,
+                    inner_episode_starts=inner,
+                    segment_length=s,
+                    plan_cache=plans,
+                    select=rows.loss_steps(T),
+                )[0]
+        if prefix_state is None:
+            with th.no_grad():
+                _, prefix_state = core.forward_trials(
+                    x.detach(),
+                    grad_start,
+                    state=init_state,
+                    inner_episode_starts=inner,
+                    segment_length=s,
+                    return_state=True,
+                    plan_cache=plans,
+                )
+            if prefix_cache is not None:
+                prefix_cache["prefix"] = (grad_start, s, prefix_state)
         rest = rows.lengths - grad_start
         width = int(rest.max())
         t = th.arange(width, device=x.device)
@@ -469,7 +481,7 @@ class MemoActorCriticPolicy(ActorCriticPolicy):
             state=prefix_state,
             inner_episode_starts=inner_rest,
             segment_length=s,
-            state_segment_length=s,
+            state_segment_length=prefix_s,
             plan_cache=plans,
             select=(t >= (rows.loss_start - grad_start)[:, None]) & (t < rest[:, None]),
         )[0]
@@ -493,7 +505,10 @@ class MemoActorCriticPolicy(ActorCriticPolicy):
             features = self._row_features(rows.observations, extractor)
             plans = rows.plans.setdefault(i, {})
             s = None if self.update_segment_lengths is None else self.update_segment_lengths[i]
-            trunk = self._trunk_rows(core, memory_in(features), rows, init, self._inner_starts(rows.observations), plans, s)
+            prefix_cache = rows.prefix_states.setdefault(i, {}) if rows.reuse_prefix and th.is_grad_enabled() else None
+            trunk = self._trunk_rows(
+                core, memory_in(features), rows, init, self._inner_starts(rows.observations), plans, s, prefix_cache
+            )
             if self.skip_features:  # the loss steps' features, row by row as the trunk gives them
                 trunk = th.cat([trunk, features[rows.loss_steps(features.shape[1])]], dim=-1)
             trunks.append(trunk)

@@ -56,6 +56,11 @@ class MemoRows:
         the loss steps (rows without ``init_state`` only: the ``"grad"`` prefix).
     :param plans: Per memory core, the plans of its ``forward_trials`` calls on these rows (they do not
         depend on the weights, so later epochs over the same minibatch reuse them).
+    :param reuse_prefix: Run the part of each row that has no gradients (before its loss steps, after
+        ``init_state``) once, in the first epoch over these rows, and continue from that state in later epochs
+        (MemoPPO's ``reuse_prefix``).
+    :param prefix_states: Per memory core, with ``reuse_prefix``: the first epoch's prefix as
+        ``(grad_start, segment_length, state)``.
     """
 
     observations: TensorObs
@@ -64,6 +69,8 @@ class MemoRows:
     init_state: ActorCriticStates | None = None
     prefix_grad_segments: int | None = None
     plans: dict[int, dict] = field(default_factory=dict, repr=False)
+    reuse_prefix: bool = False
+    prefix_states: dict[int, tuple] = field(default_factory=dict, repr=False)
 
     @property
     def n_loss_steps(self) -> int:

@@ -106,7 +106,14 @@ class MemoPPO(RecurrentPPO):
         inside its row, as with ``"no_grad"``, but the re-run starts at the window (with
         ``prefix_grad_segments=0``: at the segment open at the rollout start), where ``"no_grad"`` re-runs the
         trial from its first step. The prefix still runs with the current weights in every epoch, unlike
-        ``"state"``'s stored acting states.
+        ``"state"``'s stored acting states (see ``reuse_prefix``).
+    :param reuse_prefix: Run the part of a row that has no gradients (the prefix of ``"no_grad"``, of
+        ``"window"`` with ``window_grad=False``, or before the last ``prefix_grad_segments`` segments of
+        ``"grad"``) once per update, with the weights of the first epoch that samples its minibatch, and continue
+        later epochs over the same minibatch from that state instead of re-running it. It is reused when the
+        minibatch recurs: always with one minibatch per epoch (``batch_size`` at least the rollout), otherwise
+        where the packing draws the same rows again. Saves up to one no-gradient forward pass per epoch;
+        ``False`` (the default) re-runs it with the current weights in every epoch.
     :param max_history: Most steps of trial history kept per env (``None``: unbounded); truncation is
         logged under ``memory/history_truncated_steps``.
     :param old_policy: Where PPO's "old" log-probabilities and values come from. ``"update"``: each update
@@ -179,6 +186,7 @@ class MemoPPO(RecurrentPPO):
         train_prefix: str = "window",
         prefix_grad_segments: int | None = None,
         window_grad: bool = True,
+        reuse_prefix: bool = False,
         max_history: int | None = None,
         refresh: bool = True,
         old_policy: str = "update",
@@ -225,6 +233,14 @@ class MemoPPO(RecurrentPPO):
         if n_steps < 1:
             raise ValueError(f"n_steps must be >= 1, got {n_steps}.")
         self.train_prefix, self.prefix_grad_segments, self.window_grad = train_prefix, prefix_grad_segments, window_grad
+        if reuse_prefix and train_prefix != "no_grad" and self._row_grad_segments() is None:
+            raise ValueError(
+                f"reuse_prefix=True reuses the part of a row that runs without gradients, but train_prefix="
+                f"{train_prefix!r} with window_grad={window_grad} and prefix_grad_segments={prefix_grad_segments} "
+                "runs none: use train_prefix='no_grad', 'window' with window_grad=False, or 'grad' with "
+                "prefix_grad_segments=k, or drop reuse_prefix."
+            )
+        self.reuse_prefix = bool(reuse_prefix)
         self.max_history, self.refresh = max_history, refresh
         self.refresh_seconds = 0.0  # total spent refreshing (for benchmarks)
         # (window starts, states there) built by the refresh for the next update's "window" rows
@@ -346,6 +362,7 @@ class MemoPPO(RecurrentPPO):
             prefix_grad_segments=self._row_grad_segments(),
             gae_boundary=self.gae_boundary,
             initial_state=self.policy.initial_state,
+            reuse_prefix=self.reuse_prefix,
         )
         self._last_lstm_states = self.policy.initial_state(self.n_envs)
 
