@@ -152,6 +152,36 @@ def test_continuing_a_state_at_another_segment_length(name, rest):
         th.testing.assert_close(ys[b, : T - cut[b]], expected, atol=TOL, rtol=0)
 
 
+@pytest.mark.parametrize("name", ["memo", "rmt", "memo-direct-kv", "memo-stream"])
+@pytest.mark.parametrize("with_state", [False, True])
+def test_one_plan_serves_every_segment_length_that_closes_nothing(name, with_state):
+    """
+    Where no segment begun in a call closes in it, its plan is the same for every segment length: a plan cache
+    keeps one plan for segment lengths 4 and 7, whose outputs and states equal uncached calls at each length.
+    Where one does close, each length gets its own plan.
+    """
+    model = make_model(**VARIANTS[name])
+    x, _, _ = make_stream()
+    cut = th.tensor([8, 15, 3])  # open segments of 6 with 4, 3 and 3 observations left
+    _, state = model.forward_trials(x[:, :15], cut, segment_length=6, return_state=True)
+    state = state if with_state else None
+    # Rows of ``width``, ``width - 1`` and ``width`` steps; after the state's open segments, 4 steps close one of 4.
+    cases = ((3, False), (6, False), (7, True), (13, True)) if with_state else ((3, False), (4, True), (13, True))
+    for width, closes in cases:
+        rows, lengths = x[:, 20 : 20 + width], th.tensor([width, width - 1, width])
+        cache: dict = {}
+        for s in (4, 7):
+            kwargs = dict(state=state, segment_length=s, state_segment_length=6, return_state=True)
+            cached, cached_state = model.forward_trials(rows, lengths, plan_cache=cache, **kwargs)
+            fresh, fresh_state = model.forward_trials(rows, lengths, **kwargs)
+            th.testing.assert_close(cached, fresh, atol=TOL, rtol=0)
+            for a, b in zip(cached_state.k + cached_state.v, fresh_state.k + fresh_state.v, strict=True):
+                th.testing.assert_close(a, b, atol=TOL, rtol=0)
+            assert th.equal(cached_state.seg_len, fresh_state.seg_len)
+            assert th.equal(cached_state.n_segments, fresh_state.n_segments)
+        assert len(cache) == (2 if closes else 1), (width, closes)
+
+
 @pytest.mark.parametrize("name", list(VARIANTS))
 def test_continuing_from_a_state_and_rebuilding_it(name):
     """Rows that start mid-trial from a state (mid-segment, ragged), and the rebuilt acting state."""

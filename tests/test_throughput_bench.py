@@ -59,6 +59,7 @@ def test_bench_workload_rows(capsys):
         ),
         ("window,shared_memory=False", dict(train_prefix="window", shared_memory=False)),
         ("window:0,window_grad=False", dict(train_prefix="window", prefix_grad_segments=0, window_grad=False)),
+        ("no_grad,reuse_prefix=True", dict(train_prefix="no_grad", reuse_prefix=True)),
         (
             "no_grad,l_seg=64,l_sum=2,residual=gru",
             dict(train_prefix="no_grad", memory=dict(l_seg=64, l_sum=2, residual="gru")),
@@ -80,6 +81,7 @@ def test_recipes_parse_to_memo_ppo_arguments(spec, recipe):
         "window,l_seg=x",
         "window,residual=lstm",
         "grad,window_grad=False",
+        "no_grad,reuse_prefix=yes",
     ],
 )
 def test_bad_recipes_name_the_choices(spec):

@@ -41,13 +41,14 @@ def parse_recipe(spec: str) -> dict[str, Any]:
     A ``--prefix`` value as MemoPPO arguments.
 
     ``mode`` or ``mode:k`` (``window:4``, ``grad:2``: ``prefix_grad_segments=k``), optionally followed by
-    ``,old_policy=behaviour``, ``,window_grad=False`` (the window under ``no_grad``), ``,shared_memory=False``
+    ``,old_policy=behaviour``, ``,window_grad=False`` (the window under ``no_grad``), ``,reuse_prefix=True`` (that
+    prefix run once per update), ``,shared_memory=False``
     (the critic's own memory core, as RecurrentPPO's ``enable_critic_lstm=True``) and memory-config changes to
     the workload's: ``,seg_jitter=0.2`` (segment randomisation), ``,l_seg=64``, ``,l_sum=4`` and ``,residual=gru``.
     E.g. ``state,old_policy=behaviour,seg_jitter=0.2`` is the recipe that was the default before.
 
     :param spec: The recipe.
-    :return: ``train_prefix``, and where given ``prefix_grad_segments``, ``old_policy``, ``window_grad``,
+    :return: ``train_prefix``, and where given ``prefix_grad_segments``, ``old_policy``, ``window_grad``, ``reuse_prefix``,
         ``shared_memory`` and ``memory`` (the memory-config changes).
     """
     head, *options = spec.split(",")
@@ -68,12 +69,15 @@ def parse_recipe(spec: str) -> dict[str, Any]:
             recipe["shared_memory"] = value == "True"
         elif key == "window_grad" and value in ("True", "False") and mode == "window":
             recipe["window_grad"] = value == "True"
+        elif key == "reuse_prefix" and value in ("True", "False"):
+            recipe["reuse_prefix"] = value == "True"
         else:
             bad = True
     if bad:
         raise argparse.ArgumentTypeError(
             f"bad recipe {spec!r}: use one of {PREFIX_MODES}, or window:K / grad:K with K segments, then optionally "
-            "',old_policy=update|behaviour', ',window_grad=True|False' (window only), ',shared_memory=True|False', "
+            "',old_policy=update|behaviour', ',window_grad=True|False' (window only), ',reuse_prefix=True|False', "
+            "',shared_memory=True|False', "
             "',seg_jitter=X', ',l_seg=N', ',l_sum=N' and ',residual=add|gru'"
         )
     return recipe

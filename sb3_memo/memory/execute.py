@@ -174,14 +174,14 @@ def _run_piece(
     scales: list[float | None] | None,
 ) -> tuple[th.Tensor, BlockKV]:
     """Run one piece on ``graph``'s memory and add what it writes to it; return its outputs and its new KV."""
-    cfg, l_sum = core.config, core.config.l_sum
+    cfg = core.config
     b, C, P = piece.rows, piece.width, piece.n_summaries
     xc = _head(x, b).gather(1, piece.source[..., None].expand(b, C, x.shape[-1]))
-    if cfg.uses_summaries:
-        parts = [_head(graph.summaries, b)] if P else []
-        tokens = th.cat([*parts, xc, core.summary_queries.expand(b, l_sum, -1)], dim=1)
+    parts = [_head(graph.summaries, b)] if P else []
+    if piece.n_queries:
+        tokens = th.cat([*parts, xc, core.summary_queries.expand(b, piece.n_queries, -1)], dim=1)
     else:
-        tokens = xc
+        tokens = th.cat([*parts, xc], dim=1) if parts else xc
     kvs = []
     for i in range(cfg.n_layers):
         ks = [_head(graph.kv[block].k[i], b) for block in piece.memory]

@@ -105,6 +105,7 @@ def segment_piece_mask(
     new_summaries: th.Tensor | None,
     tokens_valid: th.Tensor,
     l_sum: int,
+    n_queries: int | None = None,
 ) -> th.Tensor:
     """
     The mask of a memo/rmt piece: queries ``[new summaries ; obs ; summary queries]`` over the keys
@@ -120,12 +121,14 @@ def segment_piece_mask(
     :param new_summaries: ``(b, l_sum)`` which new summaries the observations see (``None``: none re-encoded here).
     :param tokens_valid: ``(b, C)`` the piece's valid observations.
     :param l_sum: Summary tokens.
+    :param n_queries: Summary queries at the end of the piece (``l_sum`` by default; 0 where no row closes).
     :return: ``(b, 1, Q, K)``.
     """
     b, C = tokens_valid.shape
     dev = tokens_valid.device
     P = 0 if new_summaries is None else l_sum
-    Q = P + C + l_sum
+    n_queries = l_sum if n_queries is None else n_queries
+    Q = P + C + n_queries
     ii, p, qk = th.arange(Q, device=dev), th.arange(C, device=dev), th.arange(l_sum, device=dev)
     is_summary = ii < P
     key_parts = []
@@ -140,7 +143,7 @@ def segment_piece_mask(
         )
     obs_keys = (ii[:, None] >= P + p[None, :]) & tokens_valid[:, None, :] & ~is_summary[:, None]
     obs_keys = obs_keys | (ii[:, None] == P + p[None, :])
-    query_keys = (ii[:, None] >= P + C + qk[None, :]).expand(b, Q, l_sum)
+    query_keys = (ii[:, None] >= P + C + qk[None, :n_queries]).expand(b, Q, n_queries)
     return th.cat([*key_parts, obs_keys, query_keys], dim=-1)[:, None]
 
 

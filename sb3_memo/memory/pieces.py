@@ -59,6 +59,7 @@ class Piece:
     memory: tuple[int, ...]  # memory blocks attended, in key order
     state_segment: bool  # the state's in-progress segment follows the memory blocks
     n_summaries: int  # P, last segment's summaries re-encoded first (0 or l_sum)
+    n_queries: int  # summary queries after the observations (l_sum where a row closes its segment, else 0)
     cos: th.Tensor  # RoPE tables of the piece's positions
     sin: th.Tensor
     mask: th.Tensor  # (b, 1, Q, K)
@@ -199,7 +200,11 @@ def _segment_piece(
     p = th.arange(C, device=dev)
     positions = [] if pending is None else [summary_positions(cfg, pending.n)]
     positions.append(observation_positions(cfg, n[:, None], j[:, None] + p, first_step[:, None] + p))
-    positions.append(query_positions(cfg, n, segment.length, first_step - j))
+    # Queries only where a row closes its segment: no other token attends to them, so a piece without a close
+    # would compute them for nothing, and its plan would depend on the segment length through their positions.
+    n_queries = l_sum if bool(segment.closing.any()) else 0
+    if n_queries:
+        positions.append(query_positions(cfg, n, segment.length, first_step - j))
     cos, sin = rope_tables(cfg, th.cat(positions, dim=1))
 
     attended, total = memory.ids(), memory.total[:b]
@@ -213,12 +218,12 @@ def _segment_piece(
         new_index = total[:, None] + th.arange(l_sum, device=dev)
         new_summaries = memory.visible(Keys(pending.valid[:, None].expand(b, l_sum), new_index, None), b, total_after)
     state_rows = None if state_segment is None else state_segment[:b]
-    mask = segment_piece_mask(for_summaries, for_tokens, state_rows, new_summaries, stretch.valid, l_sum)
+    mask = segment_piece_mask(for_summaries, for_tokens, state_rows, new_summaries, stretch.valid, l_sum, n_queries)
 
     P, new_blocks, next_pending = 0 if pending is None else l_sum, [], None
     if pending is not None:
         new_blocks.append(NewBlock(memory.add_summaries(pending.valid, l_sum), 0, P))
-    if segment.closing.any():
+    if n_queries:
         if cfg.direct_kv:  # the queries' own KV is the memory
             new_blocks.append(NewBlock(memory.add_summaries(segment.closing, l_sum), P + C, P + C + l_sum))
         else:
@@ -231,6 +236,7 @@ def _segment_piece(
         memory=attended,
         state_segment=state_segment is not None,
         n_summaries=P,
+        n_queries=n_queries,
         cos=cos,
         sin=sin,
         mask=mask,
@@ -267,6 +273,7 @@ def full_context_pieces(
             memory=attended,
             state_segment=False,
             n_summaries=0,
+            n_queries=0,
             cos=cos,
             sin=sin,
             mask=mask,

@@ -145,6 +145,40 @@ def read_rows(
     )
 
 
+def segment_length_key(
+    config: MemoConfig,
+    n_steps: int,
+    lengths: th.Tensor | None,
+    state: MemoState | None,
+    state_segment_length: int | None,
+    segment_length: int,
+) -> int | None:
+    """
+    The segment length as far as a call's plan depends on it: ``None`` where no segment begun in the call closes
+    in it (the plan is then the same for every length), else ``segment_length``.
+
+    Segment randomisation draws a length per call; rows too short to close a segment of their own (PPO epochs
+    continuing a state over a short rollout) can then reuse one plan for every draw.
+
+    :param config: The memory config.
+    :param n_steps: ``T``, steps per row.
+    :param lengths: ``(B,)`` valid steps per row (``None``: all ``T``).
+    :param state: The state the rows continue, or ``None``.
+    :param state_segment_length: Length at which the state's segment in progress closes (default ``l_seg``).
+    :param segment_length: The call's segment length.
+    :return: ``segment_length`` or ``None``.
+    """
+    if not config.uses_summaries or segment_length <= config.l_sum:
+        return segment_length  # fct plans in l_seg pieces; a bad length is for plan_forward to reject
+    longest = n_steps if lengths is None else int(th.as_tensor(lengths).max()) if len(lengths) > 0 else 0
+    if state is not None:
+        in_progress = state_segment_length if state_segment_length is not None else config.l_seg
+        open_left = th.where(state.seg_len > 0, in_progress - state.seg_len, 0)
+        rows = n_steps if lengths is None else th.as_tensor(lengths, device=open_left.device)
+        longest = int((rows - open_left).max()) if len(open_left) > 0 else 0
+    return segment_length if longest >= segment_length else None
+
+
 # ---------------------------------------------------------------------- the plan
 def plan_forward(
     config: MemoConfig,

@@ -23,7 +23,7 @@ from sb3_memo.memory.config import MemoConfig
 from sb3_memo.memory.execute import run_plan
 from sb3_memo.memory.layers import Block, KVSource, RMSNorm
 from sb3_memo.memory.masks import held_slots, same_episode_slots, segment_close_masks
-from sb3_memo.memory.plan import plan_forward, read_rows
+from sb3_memo.memory.plan import plan_forward, read_rows, segment_length_key
 from sb3_memo.memory.positions import (
     current_episode_step,
     full_context_positions,
@@ -316,7 +316,13 @@ class MemoTransformer(nn.Module):
         """
         s = segment_length if segment_length is not None else self.draw_segment_length()
         scales = self._depth_scales()
-        key = (s, return_state, state_segment_length, x.shape[:2], select is None)
+        key = (
+            segment_length_key(self.config, x.shape[1], lengths, state, state_segment_length, s),
+            return_state,
+            state_segment_length,
+            x.shape[:2],
+            select is None,
+        )
         plan = None if plan_cache is None else plan_cache.get(key)
         if plan is None:
             rows = read_rows(self.config, x.shape[:2], x.device, lengths, state, inner_episode_starts)
