@@ -160,7 +160,7 @@ def test_one_plan_serves_every_segment_length_that_closes_nothing(name, with_sta
     keeps one plan for segment lengths 4 and 7, whose outputs and states equal uncached calls at each length.
     Where one does close, each length gets its own plan.
     """
-    model = make_model(**VARIANTS[name])
+    model = make_model(**VARIANTS[name], seg_jitter=0.5)  # plans are shared only where lengths are randomised
     x, _, _ = make_stream()
     cut = th.tensor([8, 15, 3])  # open segments of 6 with 4, 3 and 3 observations left
     _, state = model.forward_trials(x[:, :15], cut, segment_length=6, return_state=True)

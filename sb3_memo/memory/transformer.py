@@ -316,8 +316,12 @@ class MemoTransformer(nn.Module):
         """
         s = segment_length if segment_length is not None else self.draw_segment_length()
         scales = self._depth_scales()
+        # Only randomised segment lengths vary from call to call; reading the rows for the key costs a host sync.
+        key_s = s
+        if self.config.randomises_segments:
+            key_s = segment_length_key(self.config, x.shape[1], lengths, state, state_segment_length, s)
         key = (
-            segment_length_key(self.config, x.shape[1], lengths, state, state_segment_length, s),
+            key_s,
             return_state,
             state_segment_length,
             x.shape[:2],
