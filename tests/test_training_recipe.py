@@ -262,13 +262,18 @@ REUSE_RECIPES = [
 ]
 
 
-def count_prefix_runs(model: MemoPPO) -> list[int]:
-    """Count the memory core's prefix runs (no graph, a state returned) from now on."""
+def count_prefix_runs(model: MemoPPO) -> list:
+    """
+    Count the memory core's prefix runs (no graph, a state returned) from now on; after the count, the
+    ``(segment_length, state_segment_length)`` of every call that continues a prefix's state with gradients.
+    """
     core, runs = model.policy.memory, [0]
     forward = core.forward_trials
 
     def counted(*args, **kwargs):
         runs[0] += int(kwargs.get("return_state", False) and not th.is_grad_enabled() and core.training)
+        if th.is_grad_enabled() and kwargs.get("state_segment_length") is not None:
+            runs.append((kwargs["segment_length"], kwargs["state_segment_length"]))
         return forward(*args, **kwargs)
 
     core.forward_trials = counted
@@ -319,6 +324,7 @@ def test_reuse_prefix_runs_the_prefix_once_per_minibatch(prefix, kwargs):
     # Another segment length for the rest: the reused prefix's open segment still closes at its own 6 steps.
     other = epoch_outputs(models[1], 5)
     assert runs[1][0] == 1 and th.isfinite(other[0]).all()
+    assert runs[1][-1] == (5, 6) and runs[0][-1] == (6, 6)
     assert (other[0] - core[1][0]).abs().max() > 1e-6
 
 
