@@ -42,14 +42,14 @@ def parse_recipe(spec: str) -> dict[str, Any]:
 
     ``mode`` or ``mode:k`` (``window:4``, ``grad:2``: ``prefix_grad_segments=k``), optionally followed by
     ``,old_policy=behaviour``, ``,window_grad=False`` (the window under ``no_grad``), ``,reuse_prefix=True`` (that
-    prefix run once per update), ``,shared_memory=False``
-    (the critic's own memory core, as RecurrentPPO's ``enable_critic_lstm=True``) and memory-config changes to
-    the workload's: ``,seg_jitter=0.2`` (segment randomisation), ``,l_seg=64``, ``,l_sum=4`` and ``,residual=gru``.
+    prefix run once per update), ``,shared_memory=False`` (the critic's own memory core, as RecurrentPPO's
+    ``enable_critic_lstm=True``) and memory-config changes to the workload's: ``,seg_jitter=0.2`` (segment
+    randomisation), ``,l_seg=64``, ``,l_sum=4`` and ``,residual=gru``.
     E.g. ``state,old_policy=behaviour,seg_jitter=0.2`` is the recipe that was the default before.
 
     :param spec: The recipe.
-    :return: ``train_prefix``, and where given ``prefix_grad_segments``, ``old_policy``, ``window_grad``, ``reuse_prefix``,
-        ``shared_memory`` and ``memory`` (the memory-config changes).
+    :return: ``train_prefix``, and where given ``prefix_grad_segments``, ``old_policy``, ``window_grad``,
+        ``reuse_prefix``, ``shared_memory`` and ``memory`` (the memory-config changes).
     """
     head, *options = spec.split(",")
     mode, _, k = head.partition(":")
