@@ -37,6 +37,9 @@ default:
 # before the rollout. `sb3-memo compare --env CartPoleNoVel-v1 --algos memo_ppo ppo_lstm --seeds 3` (100k,
 # 2026-12-17, 1082 s): finals 500, 494.4, 500 (IQM 498), 475 reached at 87.5k, 100k, 37.5k; ppo_lstm 243, 500,
 # 500 (IQM 414). 328, 468, 508 s per run against ppo_lstm's 187, 231, 326 s, with 1-2 other processes on the cores.
+# Re-run on another CPU (an AMD EPYC, 2026-12-17, 3319 s with 4-5 processes on the 2 cores): finals 431.1, 460.7,
+# 361.1, ppo_lstm 500, 500, 500; 3 of the 7 seeds recorded for this entry hold 475. reuse_prefix: True (the prefix
+# once per update, 1.36x faster learn()) held 475 in 3 of 6 seeds; not adopted.
 CartPoleNoVel-v1:
   normalize: "{'norm_obs': True, 'norm_reward': False}"
   n_envs: 8
