@@ -225,8 +225,6 @@ def test_direct_kv_positions_follow_the_interleaved_stream(monkeypatch, variant)
     rope.clear()
     for s in (L_SEG, L_SEG - 1):  # a training segment length other than l_seg: the same rule
         model.forward_trials(x, segment_length=s)
-        stream = th.cat(rope, dim=1)[0]
-        if T % s:  # the unfinished last segment runs its queries too, but nothing reads them
-            stream = stream[:-L_SUM]
+        stream = th.cat(rope, dim=1)[0]  # an unfinished last segment runs no queries: nothing would read them
         assert th.equal(stream, th.arange(T + (T // s) * L_SUM))
         rope.clear()
