@@ -262,22 +262,22 @@ REUSE_RECIPES = [
 ]
 
 
-def count_prefix_runs(model: MemoPPO) -> list:
+def spy_prefix_runs(model: MemoPPO) -> dict:
     """
-    Count the memory core's prefix runs (no graph, a state returned) from now on; after the count, the
-    ``(segment_length, state_segment_length)`` of every call that continues a prefix's state with gradients.
+    From now on, count the memory core's prefix runs (``"runs"``: no graph, a state returned) and list the
+    ``(segment_length, state_segment_length)`` of every call continuing a prefix's state with gradients (``"continued"``).
     """
-    core, runs = model.policy.memory, [0]
+    core, spy = model.policy.memory, {"runs": 0, "continued": []}
     forward = core.forward_trials
 
-    def counted(*args, **kwargs):
-        runs[0] += int(kwargs.get("return_state", False) and not th.is_grad_enabled() and core.training)
+    def spied(*args, **kwargs):
+        spy["runs"] += int(kwargs.get("return_state", False) and not th.is_grad_enabled() and core.training)
         if th.is_grad_enabled() and kwargs.get("state_segment_length") is not None:
-            runs.append((kwargs["segment_length"], kwargs["state_segment_length"]))
+            spy["continued"].append((kwargs["segment_length"], kwargs["state_segment_length"]))
         return forward(*args, **kwargs)
 
-    core.forward_trials = counted
-    return runs
+    core.forward_trials = spied
+    return spy
 
 
 def epoch_outputs(model: MemoPPO, segment: int) -> tuple[th.Tensor, th.Tensor]:
@@ -301,10 +301,10 @@ def test_reuse_prefix_runs_the_prefix_once_per_minibatch(prefix, kwargs):
         collect(models[-1], 3)
         models[-1].policy.set_training_mode(True)
     np.testing.assert_array_equal(models[0].rollout_buffer.actions, models[1].rollout_buffer.actions)
-    runs = [count_prefix_runs(model) for model in models]
+    spies = [spy_prefix_runs(model) for model in models]
     first = [epoch_outputs(model, 6) for model in models]
     th.testing.assert_close(first[1], first[0], atol=TOL, rtol=0)
-    assert runs[0][0] == runs[1][0] == 1
+    assert spies[0]["runs"] == spies[1]["runs"] == 1
 
     for model in models:  # the heads only: the prefix is the same either way
         with th.no_grad():
@@ -312,19 +312,19 @@ def test_reuse_prefix_runs_the_prefix_once_per_minibatch(prefix, kwargs):
     heads = [epoch_outputs(model, 6) for model in models]
     th.testing.assert_close(heads[1], heads[0], atol=TOL, rtol=0)
     assert (heads[0][0] - first[0][0]).abs().max() > 1e-3
-    assert runs[0][0] == 2 and runs[1][0] == 1
+    assert spies[0]["runs"] == 2 and spies[1]["runs"] == 1
 
     for model in models:  # the memory core: only the re-run prefix sees it
         with th.no_grad():
             model.policy.memory.blocks[0].attn.qkv.weight.mul_(1.5)
     core = [epoch_outputs(model, 6) for model in models]
     assert (core[1][0] - core[0][0]).abs().max() > 1e-4
-    assert runs[0][0] == 3 and runs[1][0] == 1
+    assert spies[0]["runs"] == 3 and spies[1]["runs"] == 1
 
     # Another segment length for the rest: the reused prefix's open segment still closes at its own 6 steps.
     other = epoch_outputs(models[1], 5)
-    assert runs[1][0] == 1 and th.isfinite(other[0]).all()
-    assert runs[1][-1] == (5, 6) and runs[0][-1] == (6, 6)
+    assert spies[1]["runs"] == 1 and th.isfinite(other[0]).all()
+    assert spies[1]["continued"][-1] == (5, 6) and spies[0]["continued"][-1] == (6, 6)
     assert (other[0] - core[1][0]).abs().max() > 1e-6
 
 
@@ -336,9 +336,9 @@ def test_reuse_prefix_resets_every_update():
         collect(model, 2)
         model._advance_history()
         model.refresh_memory()
-        runs = count_prefix_runs(model)
+        spy = spy_prefix_runs(model)
         model.learn(2 * N_STEPS * 2, reset_num_timesteps=False)  # two updates of one minibatch each
-        counts.append(runs[0])
+        counts.append(spy["runs"])
     assert counts == [6, 2]
 
 

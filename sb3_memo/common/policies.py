@@ -437,8 +437,9 @@ class MemoActorCriticPolicy(ActorCriticPolicy):
         """
         R, T, _ = x.shape
         s = segment_length if segment_length is not None else core.draw_segment_length()
-        if prefix_cache:
-            grad_start, prefix_s, prefix_state = prefix_cache["prefix"]
+        cached = None if prefix_cache is None else prefix_cache.get("prefix")
+        if cached is not None:
+            grad_start, prefix_s, prefix_state = cached
         else:
             k = rows.prefix_grad_segments
             grad_start, prefix_s, prefix_state = th.zeros_like(rows.lengths), s, None

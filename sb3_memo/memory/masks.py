@@ -105,7 +105,7 @@ def segment_piece_mask(
     new_summaries: th.Tensor | None,
     tokens_valid: th.Tensor,
     l_sum: int,
-    n_queries: int | None = None,
+    n_queries: int,
 ) -> th.Tensor:
     """
     The mask of a memo/rmt piece: queries ``[new summaries ; obs ; summary queries]`` over the keys
@@ -121,13 +121,12 @@ def segment_piece_mask(
     :param new_summaries: ``(b, l_sum)`` which new summaries the observations see (``None``: none re-encoded here).
     :param tokens_valid: ``(b, C)`` the piece's valid observations.
     :param l_sum: Summary tokens.
-    :param n_queries: Summary queries at the end of the piece (``l_sum`` by default; 0 where no row closes).
+    :param n_queries: Summary queries at the end of the piece: ``l_sum``, or 0 where no row closes its segment.
     :return: ``(b, 1, Q, K)``.
     """
     b, C = tokens_valid.shape
     dev = tokens_valid.device
     P = 0 if new_summaries is None else l_sum
-    n_queries = l_sum if n_queries is None else n_queries
     Q = P + C + n_queries
     ii, p, qk = th.arange(Q, device=dev), th.arange(C, device=dev), th.arange(l_sum, device=dev)
     is_summary = ii < P

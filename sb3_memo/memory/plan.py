@@ -170,12 +170,11 @@ def segment_length_key(
     """
     if not config.uses_summaries or segment_length <= config.l_sum:
         return segment_length  # fct plans in l_seg pieces; a bad length is for plan_forward to reject
-    longest = n_steps if lengths is None else int(th.as_tensor(lengths).max()) if len(lengths) > 0 else 0
-    if state is not None:
+    new_steps = th.as_tensor(n_steps if lengths is None else lengths)  # steps of segments begun in the call
+    if state is not None:  # they begin once the state's open segment closes
         in_progress = state_segment_length if state_segment_length is not None else config.l_seg
-        open_left = th.where(state.seg_len > 0, in_progress - state.seg_len, 0)
-        rows = n_steps if lengths is None else th.as_tensor(lengths, device=open_left.device)
-        longest = int((rows - open_left).max()) if len(open_left) > 0 else 0
+        new_steps = new_steps.to(state.seg_len.device) - th.where(state.seg_len > 0, in_progress - state.seg_len, 0)
+    longest = int(new_steps.max()) if new_steps.numel() > 0 else 0
     return segment_length if longest >= segment_length else None
 
 
