@@ -180,6 +180,24 @@ def test_resume_keeps_finished_runs_and_runs_the_rest(conf_dir, tmp_path):
     assert compare.finished_runs(out, {**json.loads((out / "results.json").read_text()), "timesteps": 256}) == []
 
 
+def test_resume_runs_again_an_algo_whose_config_entry_changed(tmp_path):
+    entries = {"memo_ppo": {"n_epochs": 4, "policy_kwargs": "dict(net_arch=(16,))"}, "ppo_lstm": {"n_epochs": 4}}
+    meta = {key: None for key in compare.RESUME_KEYS} | {"algos": ["memo_ppo", "ppo_lstm"], "seeds": 2}
+    runs = [record(algo, seed, [0.5]) for algo in meta["algos"] for seed in range(2)]
+    (tmp_path / "results.json").write_text(json.dumps({**meta, "entries": entries, "runs": runs, "duration_s": 9.0}))
+
+    def kept(memo_entry: dict) -> list[tuple[str, int]]:
+        now = {**meta, "entries": {**entries, "memo_ppo": memo_entry}}
+        return [(r["algo"], r["seed"]) for r in compare.finished_runs(tmp_path, now)]
+
+    assert kept(dict(entries["memo_ppo"])) == [("memo_ppo", 0), ("memo_ppo", 1), ("ppo_lstm", 0), ("ppo_lstm", 1)]
+    assert kept({**entries["memo_ppo"], "n_epochs": 10}) == [("ppo_lstm", 0), ("ppo_lstm", 1)]
+    # Nothing kept: none of the earlier time counts either.
+    changed = {**meta, "entries": {"memo_ppo": {}, "ppo_lstm": {}}}
+    assert compare.finished_runs(tmp_path, changed) == [] and compare.earlier_duration(tmp_path, changed) == 0.0
+    assert compare.earlier_duration(tmp_path, {**meta, "entries": entries}) == 9.0
+
+
 def test_smoke_is_a_few_thousand_steps(conf_dir, tmp_path):
     import argparse
 

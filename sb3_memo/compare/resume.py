@@ -1,8 +1,8 @@
 """
 ``--resume``: what an earlier comparison in the same folder left that this one can keep or continue.
 
-- Finished runs are kept when the earlier comparison had the same settings (:data:`RESUME_KEYS`,
-  :func:`finished_runs`), and so is the time they took (:func:`earlier_duration`).
+- Finished runs are kept when the earlier comparison had the same settings (:data:`RESUME_KEYS`) and their algo
+  the same config entry (:func:`finished_runs`), and so is the time they took (:func:`earlier_duration`).
 - An unfinished run continues from its latest checkpoint (:func:`find_checkpoint`): the model, the VecNormalize
   statistics and what compare needs to go on, saved after every periodic evaluation (:func:`save_checkpoint`), and
   only when the checkpoint's fingerprint is the run's (:func:`run_fingerprint`).
@@ -158,7 +158,10 @@ def finished_in(earlier: dict[str, Any], meta: dict[str, Any]) -> list[dict[str,
     """
     if not earlier or any(earlier.get(key) != meta.get(key) for key in RESUME_KEYS):
         return []
-    wanted = {(algo, seed) for algo in meta["algos"] for seed in range(meta["seeds"])}
+    # An algo whose config entry changed (an edited file, another --conf-dir) is run again, seed by seed.
+    entries = json.loads(json.dumps(meta.get("entries", {}), default=str))
+    same_entry = {algo for algo in meta["algos"] if earlier.get("entries", {}).get(algo) == entries.get(algo)}
+    wanted = {(algo, seed) for algo in same_entry for seed in range(meta["seeds"])}
     return [r for r in earlier.get("runs", []) if r.get("status") == "done" and (r["algo"], r["seed"]) in wanted]
 
 
@@ -166,9 +169,9 @@ def finished_runs(out: Path, meta: dict[str, Any]) -> list[dict[str, Any]]:
     """
     The finished runs of an earlier comparison in ``out`` that this one would repeat exactly.
 
-    A run is kept when the earlier comparison had the same env, budget, evaluation settings and ``--params``,
-    and the run's status is ``done``; runs that failed or were interrupted are run again (from their checkpoint, see
-    :func:`find_checkpoint`).
+    A run is kept when the earlier comparison had the same env, budget, evaluation settings and ``--params``, its
+    algo the same config entry, and the run's status is ``done``; runs that failed or were interrupted are run again
+    (from their checkpoint, see :func:`find_checkpoint`).
 
     :param out: The output folder of the earlier comparison.
     :param meta: This comparison's metadata (see ``results.json``).
@@ -189,4 +192,4 @@ def earlier_duration(out: Path, meta: dict[str, Any]) -> float:
     :return: The earlier ``duration_s``, or 0 when nothing of the earlier comparison is kept.
     """
     earlier = _same_comparison(out, meta)
-    return 0.0 if earlier is None else float(earlier.get("duration_s") or 0.0)
+    return float(earlier.get("duration_s") or 0.0) if earlier is not None and finished_in(earlier, meta) else 0.0
