@@ -134,10 +134,10 @@ def test_tmaze50_is_solved_by_a_majority_of_seeds():
 def _cartpole_no_vel_best_eval(seed: int) -> float:
     """
     zoo_configs/memo_ppo.yml's CartPoleNoVel-v1 entry (the zoo's tuned ppo_lstm settings, Tanh,
-    ``train_prefix="window"`` with ``window_grad=False``, learning rate ``lin_5e-4``, a separate critic core like the zoo's
-    ``enable_critic_lstm=True``, ``VecNormalize`` without reward normalisation) for 100k env-steps, with an
-    ``EvalCallback`` every 10k steps (10 deterministic episodes on a separate env with the synced normalisation),
-    as rl-zoo3 and SB3 measure "reaches within 100k". Returns the best evaluation.
+    ``train_prefix="window"`` with ``window_grad=False`` and ``reuse_prefix=True``, learning rate ``lin_5e-4``, a
+    separate critic core like the zoo's ``enable_critic_lstm=True``, ``VecNormalize`` without reward normalisation)
+    for 100k env-steps, with an ``EvalCallback`` every 10k steps (10 deterministic episodes on a separate env with
+    the synced normalisation), as rl-zoo3 and SB3 measure "reaches within 100k". Returns the best evaluation.
     """
     # One thread: the result is then the same from run to run on a machine (with more, the order of float sums
     # changes, and so does the trajectory of this noisy run).
@@ -162,6 +162,7 @@ def _cartpole_no_vel_best_eval(seed: int) -> float:
         train_prefix="window",
         window_grad=False,  # the prefix from one segment before the rollout, under no_grad
         prefix_grad_segments=1,
+        reuse_prefix=True,  # that prefix run once per update
         old_policy="behaviour",  # the entry as measured: segment randomisation, a length per minibatch
         seed=seed,
         policy_kwargs=dict(

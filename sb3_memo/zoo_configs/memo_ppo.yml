@@ -25,21 +25,14 @@ default:
   n_timesteps: !!float 1e6
   policy: 'MlpPolicy'
 
-# Tuned by hand on this machine (2026-12-14, one learn(100_000) per run, 10 deterministic eval episodes; the
-# sweep is in docs/guide/learning_log.md, "CartPoleNoVel"). The zoo's tuned ppo_lstm entry with SB3's default Tanh,
-# train_prefix no_grad, lr lin_5e-4 (above 5e-4 the transformer was unstable), and a separate critic core
-# (shared_memory=False, as the zoo's enable_critic_lstm=True). Rewards are not normalised: with the zoo's default
-# VecNormalize (rewards too) two seeds peaked at 385 and 351. It keeps segment randomisation 0.2 and old_policy
-# "behaviour", the settings it was measured with.
-# l_seg 64 since 2026-12-16 (16 before: finals 238, 498, 500); there, no_grad ended at 500, 500, 480.5 in 698-828 s
-# per run against ppo_lstm's 290-370 s (it re-runs each row's episode so far). Since 2026-12-17 the same gradients
-# from a capped prefix: train_prefix window with window_grad False re-runs, under no_grad, only from one segment
-# before the rollout. `sb3-memo compare --env CartPoleNoVel-v1 --algos memo_ppo ppo_lstm --seeds 3` (100k,
-# 2026-12-17, 1082 s): finals 500, 494.4, 500 (IQM 498), 475 reached at 87.5k, 100k, 37.5k; ppo_lstm 243, 500,
-# 500 (IQM 414). 328, 468, 508 s per run against ppo_lstm's 187, 231, 326 s, with 1-2 other processes on the cores.
-# Re-run on another CPU (an AMD EPYC, 2026-12-17, 3319 s with 4-5 processes on the 2 cores): finals 431.1, 460.7,
-# 361.1, ppo_lstm 500, 500, 500; 3 of the 7 seeds recorded for this entry hold 475. reuse_prefix: True (the prefix
-# once per update, 1.36x faster learn()) held 475 in 3 of 6 seeds; not adopted.
+# Tuned by hand on this machine (the runs are in docs/guide/learning_log.md, "CartPoleNoVel"). The zoo's tuned
+# ppo_lstm entry with SB3's default Tanh, lr lin_5e-4, rewards not normalised, segment randomisation 0.2 with
+# old_policy "behaviour", and a separate critic core (shared_memory=False, as the zoo's enable_critic_lstm=True).
+# The recipe: train_prefix window with window_grad False re-runs, under no_grad, only from one segment before the
+# rollout, and reuse_prefix runs that prefix once per update (1.36x faster learn()). Measured 2026-12-17 on a 2-core
+# AMD EPYC, `sb3-memo compare --env CartPoleNoVel-v1 --algos memo_ppo --seeds 6` (100k, seeds 0-2 beside ppo_lstm):
+# finals 377.6, 500, 192.6, 499.1, 500, 500 (IQM 469), 299-443 s per run with one other run on the cores; the same
+# entry without reuse_prefix 431.1, 460.7, 361.1, 488.2, 195.2, 232.5 (IQM 371); ppo_lstm 500, 500, 500.
 CartPoleNoVel-v1:
   normalize: "{'norm_obs': True, 'norm_reward': False}"
   n_envs: 8
@@ -56,6 +49,7 @@ CartPoleNoVel-v1:
   train_prefix: window
   window_grad: False
   prefix_grad_segments: 1
+  reuse_prefix: True
   old_policy: behaviour
   policy_kwargs: "dict(ortho_init=False, shared_memory=False, net_arch=dict(pi=[64], vf=[64]),
                        memory_kwargs=dict(variant='memo', d_model=64, n_layers=1, n_heads=4, d_ff=128, l_seg=64, l_sum=2, seg_jitter=0.2))"

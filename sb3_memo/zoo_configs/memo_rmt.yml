@@ -26,6 +26,7 @@ CartPoleNoVel-v1:
   train_prefix: window
   window_grad: False
   prefix_grad_segments: 1
+  reuse_prefix: True
   old_policy: behaviour
   policy_kwargs: "dict(ortho_init=False, shared_memory=False, net_arch=dict(pi=[64], vf=[64]),
                        memory_kwargs=dict(variant='rmt', d_model=64, n_layers=1, n_heads=4, d_ff=128, l_seg=64, l_sum=2, seg_jitter=0.2))"
