@@ -32,7 +32,8 @@ default:
 # rollout, and reuse_prefix runs that prefix once per update (1.36x faster learn()). Measured 2026-12-17 on a 2-core
 # AMD EPYC, `sb3-memo compare --env CartPoleNoVel-v1 --algos memo_ppo --seeds 6` (100k, seeds 0-2 beside ppo_lstm):
 # finals 377.6, 500, 192.6, 499.1, 500, 500 (IQM 469), 299-443 s per run with one other run on the cores; the same
-# entry without reuse_prefix 431.1, 460.7, 361.1, 488.2, 195.2, 232.5 (IQM 371); ppo_lstm 500, 500, 500.
+# entry without reuse_prefix 431.1, 460.7, 361.1, 488.2, 195.2, 232.5 (IQM 371); ppo_lstm 500, 500, 500. Trained in
+# turns with ppo_lstm's entry in one process (benchmarks/entry_wall_time.py, seeds 0-2): 0.91-0.99x its wall time.
 CartPoleNoVel-v1:
   normalize: "{'norm_obs': True, 'norm_reward': False}"
   n_envs: 8
