@@ -33,7 +33,8 @@ default:
 # AMD EPYC, `sb3-memo compare --env CartPoleNoVel-v1 --algos memo_ppo --seeds 6` (100k, seeds 0-2 beside ppo_lstm):
 # finals 377.6, 500, 192.6, 499.1, 500, 500 (IQM 469), 299-443 s per run with one other run on the cores; the same
 # entry without reuse_prefix 431.1, 460.7, 361.1, 488.2, 195.2, 232.5 (IQM 371); ppo_lstm 500, 500, 500. Trained in
-# turns with ppo_lstm's entry in one process (benchmarks/entry_wall_time.py, seeds 0-2): 0.91-0.99x its wall time.
+# turns with ppo_lstm's entry in one process (benchmarks/entry_wall_time.py, seeds 0-5): 0.91-1.09x its wall time,
+# finals 500, 470.6, 497.5, 194.6, 204.8, 147.2 (ppo_lstm 296.8, 263.2, 500, 492.5, 500, 500).
 CartPoleNoVel-v1:
   normalize: "{'norm_obs': True, 'norm_reward': False}"
   n_envs: 8
