@@ -18,7 +18,6 @@ import contextlib
 import io
 import json
 import tempfile
-import time
 
 import numpy as np
 import torch as th
@@ -26,6 +25,7 @@ from stable_baselines3.common.evaluation import evaluate_policy
 from stable_baselines3.common.vec_env import sync_envs_normalization
 
 from sb3_memo import compare
+from sb3_memo.bench.throughput import time_learn_interleaved
 from sb3_memo.compare.run import _experiment
 from sb3_memo.zoo import register_zoo
 
@@ -67,30 +67,20 @@ def main() -> None:
         budget = specs[0].timesteps
         for model in models:
             fixed_budget_progress(model, budget)
-        walls = [0.0] * len(models)
-        rounds = 0
-        while any(model.num_timesteps < budget for model in models):
-            for i in range(len(models)) if rounds % 2 == 0 else reversed(range(len(models))):
-                model = models[i]
-                if model.num_timesteps >= budget:
-                    continue
-                start = time.perf_counter()
-                model.learn(model.n_steps * model.n_envs, reset_num_timesteps=rounds == 0)
-                walls[i] += time.perf_counter() - start
-            rounds += 1
+        timings = time_learn_interleaved(models, budget)  # the bench's turns, one rollout and update each
         result = {"env": args.env, "seed": args.seed, "timesteps": budget}
-        for spec, (manager, model), wall in zip(specs, built, walls, strict=True):
+        for spec, (manager, model), timing in zip(specs, built, timings, strict=True):
             eval_env = manager.create_envs(1, eval_env=True)
             sync_envs_normalization(model.get_env(), eval_env)
             mean, _ = evaluate_policy(model, eval_env, n_eval_episodes=args.eval_episodes, deterministic=True)
             episodes = [info["r"] for info in model.ep_info_buffer]
             result[spec.algo] = {
-                "wall_s": round(wall, 1),
+                **{key: round(timing[key], 1) for key in ("wall_s", "collect_s", "train_s")},
                 "final_eval": round(float(mean), 2),
                 "train_return_last_100": round(float(np.mean(episodes)), 2) if episodes else None,
                 "last_learning_rate": float(model.lr_schedule(model._current_progress_remaining)),
             }
-        result["wall_ratio"] = round(walls[0] / walls[1], 3)
+        result["wall_ratio"] = round(timings[0]["wall_s"] / timings[1]["wall_s"], 3)
     print(json.dumps(result))
 
 
