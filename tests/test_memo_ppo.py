@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import warnings
+
 import csv
 
 import gymnasium as gym
@@ -480,6 +482,23 @@ def test_nan_observation_names_env_and_step():
 def test_short_rows_warn_that_the_summary_writer_gets_no_gradient():
     with pytest.warns(UserWarning, match="summary writer"):
         MemoPPO("MlpPolicy", "CartPole-v1", n_steps=12, batch_size=12, train_prefix="no_grad", policy_kwargs=tiny_kwargs())
+
+
+@pytest.mark.parametrize(("prefix", "k", "warns"), [("window", 0, False), ("window", None, False), ("grad", 0, True)])
+def test_short_rows_warn_only_where_the_prefix_is_constant(prefix, k, warns):
+    """A window of no whole segment keeps its gradients; ``"grad"`` with none runs a constant prefix."""
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        MemoPPO(
+            "MlpPolicy",
+            "CartPole-v1",
+            n_steps=12,
+            batch_size=12,
+            train_prefix=prefix,
+            prefix_grad_segments=k,
+            policy_kwargs=tiny_kwargs(),
+        )
+    assert any("summary writer" in str(w.message) for w in caught) == warns
 
 
 def test_batch_size_above_the_rollout_warns_and_trains():

@@ -89,14 +89,19 @@ def test_constant_prefixes_do_not_reach_earlier_rollouts(prefix):
         assert distance > N_STEPS and grad == 0.0
 
 
-def test_window_reach_is_its_segments_before_the_rollout_start():
-    """Window k: rows of continuing trials start at the k-th segment boundary before the rollout start."""
-    model = make_model("window", prefix_grad_segments=2)
+@pytest.mark.parametrize("window", [0, 2])
+def test_window_reach_is_its_segments_before_the_rollout_start(window):
+    """
+    Window k: rows of continuing trials start at the k-th segment boundary before the rollout start. With k=0
+    that is the start of the segment open at the rollout start, whose first steps are in the previous rollout.
+    """
+    model = make_model("window", prefix_grad_segments=window)
     collect(model, 3)
     history = model.trial_history.lengths
-    np.testing.assert_array_equal(model.rollout_buffer.window_starts, (history // 4 - 2) * 4)
+    assert history[0] % 4 > 0  # the rollout starts inside a segment: k=0 still reaches before it
+    np.testing.assert_array_equal(model.rollout_buffer.window_starts, (history // 4 - window) * 4)
     distance, grad = reach(model)  # the only minibatch holds the whole rollout: its first row is env 0's
-    assert distance == history[0] % 4 + 2 * 4
+    assert distance == history[0] % 4 + window * 4
     assert grad > 1e-8
 
 

@@ -87,20 +87,20 @@ class MemoPPO(RecurrentPPO):
     :param verbose: 0 no output, 1 info, 2 debug.
     :param seed: Seed for the pseudo random generators.
     :param device: Device (cpu, cuda, ...).
-    :param train_prefix: How a training row uses the part of its trial before its loss steps:
-        ``"window"`` (the default) re-runs, with gradients through every summary, this rollout's part of the
-        trial and the last ``prefix_grad_segments`` segments before it (default 1), continuing the acting
-        state at that segment boundary, a constant rebuilt with the current weights: a loss reaches every
-        summary written in its rollout and at least one segment before it, at a cost that does not grow with
-        the trial. ``"grad"`` re-runs the trial from its first step with gradients through every summary (the
-        paper's Algorithm 2 with unbounded reach; costs more as trials grow); ``"no_grad"`` re-runs it under
-        ``no_grad``; ``"state"`` starts the row from the acting state stored at the row's start (a constant
-        prefix, cheapest, like RecurrentPPO's stored states: a loss reaches no summary written before its
-        row). The docs' learning page has the measurements behind the default.
+    :param train_prefix: How a training row uses the part of its trial before its loss steps: ``"window"`` (the
+        default) re-runs, with gradients through every summary, this rollout's part of the trial from the start of
+        the segment open at the rollout start, and ``prefix_grad_segments`` more segments before it (default 1),
+        continuing the acting state at that segment boundary, a constant rebuilt with the current weights: a loss
+        reaches every summary written in its rollout and at least one segment before it, at a cost that does not
+        grow with the trial. ``"grad"`` re-runs the trial from its first step with gradients through every summary
+        (the paper's Algorithm 2 with unbounded reach; costs more as trials grow); ``"no_grad"`` re-runs it under
+        ``no_grad``; ``"state"`` starts the row from the acting state stored at the row's start (a constant prefix,
+        cheapest, like RecurrentPPO's stored states: a loss reaches no summary written before its row). The docs'
+        learning page has the measurements behind the default.
     :param prefix_grad_segments: With ``train_prefix="grad"``, keep gradients only through the last ``k``
         segments before the loss steps (the rest of the prefix runs under ``no_grad``); ``None``: all.
-        With ``train_prefix="window"``, the window's width: the number of segments before the rollout start
-        that rows re-run (with gradients unless ``window_grad=False``; ``None``: 1).
+        With ``train_prefix="window"``, the window's width: how many whole segments before the one open at the
+        rollout start rows also re-run (with gradients unless ``window_grad=False``; ``None``: 1).
     :param window_grad: With ``train_prefix="window"``, ``False`` re-runs a row's prefix (its window, and the
         rollout's steps before its loss steps) under ``no_grad``: a loss then reaches only the summaries written
         inside its row, as with ``"no_grad"``, but the re-run starts at the window (with
@@ -445,7 +445,12 @@ class MemoPPO(RecurrentPPO):
     def _warn_about_gradients(self, uses_summaries: bool, l_seg: int, row_len: int) -> None:
         if not uses_summaries:
             return
-        constant_prefix = self.train_prefix in ("no_grad", "state") or self.prefix_grad_segments == 0 or not self.window_grad
+        # A window row keeps its gradients at any width; "grad" with no gradient segment runs a constant prefix.
+        constant_prefix = (
+            self.train_prefix in ("no_grad", "state")
+            or (self.train_prefix == "grad" and self.prefix_grad_segments == 0)
+            or not self.window_grad
+        )
         if constant_prefix and row_len < 2 * l_seg:
             warnings.warn(
                 f"With train_prefix={self.train_prefix!r}, a training row holds at most {row_len} loss steps "
