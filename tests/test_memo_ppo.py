@@ -2,9 +2,8 @@
 
 from __future__ import annotations
 
-import warnings
-
 import csv
+import warnings
 
 import gymnasium as gym
 import numpy as np
