@@ -116,7 +116,9 @@ sb3_memo/TMaze50Trial-v0:
 # RecurrentPPO's enable_critic_lstm=True). `sb3-memo compare --env sb3_memo/TMaze200-v0 --algos memo_ppo --seeds 3`
 # (5e5 steps, 2026-12-16, 963-1559 s per run with 2 other runs on the 2 cores): eval 1.0 reached at 250k, 187k,
 # 187k and held to the end; finals 1.0, 1.0, 1.0. With the shared trunk: 1.0 at 125k, 125k, 250k, finals 0.55,
-# 1.0, 1.0 (seed 0 fell back at the end). With lr 3e-4, one seed of three learned (at 500k).
+# 1.0, 1.0 (seed 0 fell back at the end). With lr 3e-4, one seed of three learned (at 500k). Re-run to 6 seeds on
+# the code of 2026-12-17 (`--seeds 6 --resume`): finals 1.0 in all six, 1.0 reached at 125k-312k, 852-1943 s per run;
+# with prefix_grad_segments 0, 4 of 6.
 sb3_memo/TMaze200-v0:
   <<: *tmaze
   learning_rate: !!float 1e-3
