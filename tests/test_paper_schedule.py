@@ -15,6 +15,7 @@ import torch as th
 from gymnasium import spaces
 from stable_baselines3 import PPO
 from stable_baselines3.common.buffers import RolloutBuffer
+from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.vec_env import DummyVecEnv
 
 from sb3_memo import MemoPPO
@@ -319,6 +320,76 @@ def test_partial_updates_with_trials_learn_save_and_load(flatten, tmp_path):
     obs = loaded.get_env().reset()
     action, _ = loaded.predict(obs, episode_start=np.ones(2, dtype=bool))
     assert action.shape == (2,)
+
+
+# ---------------------------------------------------------------------- lr_warmup_steps
+class RecordedLearningRates(BaseCallback):
+    """The optimizer's learning rate and ``num_timesteps`` at the start of each rollout (after the last update)."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.seen: list[tuple[int, float]] = []
+
+    def _on_rollout_start(self) -> None:
+        self.seen.append((self.model.num_timesteps, self.model.policy.optimizer.param_groups[0]["lr"]))
+
+    def _on_step(self) -> bool:
+        return True
+
+
+@pytest.mark.parametrize("partial_updates", [0, 2])
+def test_lr_warmup_rises_linearly_then_follows_the_schedule(partial_updates):
+    """Each update's learning rate is the schedule's times num_timesteps / lr_warmup_steps, then the schedule's."""
+    model = make_model(
+        ragged_env(), learning_rate=lambda progress: 1e-3 * progress, lr_warmup_steps=100, partial_updates=partial_updates
+    )
+    per_update = model.n_envs * model.partial_update_interval
+    applied: list[tuple[int, float, float]] = []
+    original = model._update_learning_rate
+
+    def record(optimizers):
+        original(optimizers)
+        lr = optimizers.param_groups[0]["lr"]
+        assert model.logger.name_to_value["train/learning_rate"] == lr  # SB3's log shows the rate really used
+        applied.append((model.num_timesteps, model._current_progress_remaining, lr))
+
+    model._update_learning_rate = record
+    total = 6 * model.n_steps * model.n_envs  # 216 steps: warm-up over the first 100
+    model.learn(total)
+    assert len(applied) == 6 * (partial_updates + 1)
+    assert [t for t, _, _ in applied] == [per_update * (i + 1) for i in range(len(applied))]
+    for t, progress, lr in applied:
+        expected = 1e-3 * progress * min(1.0, t / 100)
+        assert lr == pytest.approx(expected, rel=1e-9)
+    assert applied[0][2] < 0.5 * 1e-3 * applied[0][1]  # warmed-up updates are really scaled down
+    assert applied[-1][2] == pytest.approx(1e-3 * applied[-1][1], rel=1e-9)  # then none is
+
+
+def test_lr_warmup_is_counted_across_learn_calls_and_saved(tmp_path):
+    model = make_model(ragged_env(), learning_rate=1e-3, lr_warmup_steps=144)
+    steps = model.n_steps * model.n_envs  # 36
+    model.learn(steps)
+    assert model.policy.optimizer.param_groups[0]["lr"] == pytest.approx(1e-3 * 36 / 144)
+    model.save(tmp_path / "model")
+    loaded = MemoPPO.load(tmp_path / "model", env=ragged_env())
+    assert loaded.lr_warmup_steps == 144
+    callback = RecordedLearningRates()
+    loaded.learn(3 * steps, callback=callback, reset_num_timesteps=False)
+    assert [t for t, _ in callback.seen] == [36, 72, 108]
+    assert [lr for _, lr in callback.seen[1:]] == pytest.approx([1e-3 * 72 / 144, 1e-3 * 108 / 144])
+    assert loaded.policy.optimizer.param_groups[0]["lr"] == pytest.approx(1e-3)  # at 144 steps: warmed up
+
+
+def test_no_lr_warmup_is_sb3s_schedule():
+    model = make_model(ragged_env(), learning_rate=lambda progress: 1e-3 * progress)
+    model.learn(2 * model.n_steps * model.n_envs)
+    assert model.policy.optimizer.param_groups[0]["lr"] == pytest.approx(1e-3 * model._current_progress_remaining)
+
+
+@pytest.mark.parametrize("bad", [-1, 1.5, True, "100"])
+def test_bad_lr_warmup_steps_is_an_error(bad):
+    with pytest.raises(ValueError, match="lr_warmup_steps must be an integer >= 0"):
+        make_model(ragged_env(), lr_warmup_steps=bad)
 
 
 # ---------------------------------------------------------------------- init_from

@@ -33,7 +33,7 @@ from stable_baselines3.common.buffers import RolloutBuffer
 from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedule
-from stable_baselines3.common.utils import FloatSchedule, obs_as_tensor
+from stable_baselines3.common.utils import FloatSchedule, obs_as_tensor, update_learning_rate
 from stable_baselines3.common.vec_env import VecEnv
 
 from sb3_memo.common.buffers import (
@@ -138,6 +138,11 @@ class MemoPPO(RecurrentPPO):
         update (their rows keep the trial prefix) and each followed by a refresh of the acting memory; the
         update at the rollout end covers the whole rollout. The paper: 15 (16 updates per rollout of 4096).
         ``0`` (the default): one update per rollout.
+    :param lr_warmup_steps: The paper's learning-rate warm-up: over the first ``lr_warmup_steps`` env-steps
+        (``num_timesteps``, counted across ``learn()`` calls that do not reset it) each update's learning rate is
+        ``learning_rate``'s value times ``num_timesteps / lr_warmup_steps``, so it rises linearly from near 0;
+        after that it is ``learning_rate``'s value. The paper warms up over 100k env-steps. ``0`` (the default):
+        no warm-up.
     :param init_from: Path of a saved MemoPPO model (typically ``variant="fct"``) whose weights initialise this
         one when it is built (the paper's AC baseline: Memo from a pre-trained full-context transformer). The
         memory core's parameters must all fit (a ``ValueError`` lists those that do not); the rest of the
@@ -192,6 +197,7 @@ class MemoPPO(RecurrentPPO):
         old_policy: str = "update",
         gae_boundary: str = "trial",
         partial_updates: int = 0,
+        lr_warmup_steps: int = 0,
         init_from: str | None = None,
         _init_setup_model: bool = True,
     ) -> None:
@@ -208,6 +214,12 @@ class MemoPPO(RecurrentPPO):
                 f"n_steps={n_steps} is not a multiple of {partial_updates + 1}: pick n_steps or partial_updates so "
                 "that it is (the paper: n_steps=4096, partial_updates=15, an update every 256 steps)."
             )
+        if isinstance(lr_warmup_steps, bool) or not isinstance(lr_warmup_steps, (int, np.integer)) or lr_warmup_steps < 0:
+            raise ValueError(
+                f"lr_warmup_steps must be an integer >= 0 (env-steps of learning-rate warm-up; 0: none), got "
+                f"{lr_warmup_steps!r}."
+            )
+        self.lr_warmup_steps = int(lr_warmup_steps)
         if init_from is not None and not isinstance(init_from, (str, os.PathLike)):
             raise ValueError(f"init_from must be the path of a saved MemoPPO model (a string), got {init_from!r}.")
         self.gae_boundary, self.partial_updates = gae_boundary, int(partial_updates)
@@ -579,6 +591,20 @@ class MemoPPO(RecurrentPPO):
         self._advance_history()
         if self.refresh:
             self.refresh_memory()
+
+    def current_learning_rate(self) -> float:
+        """The learning rate of the next update: the schedule's value, scaled down during ``lr_warmup_steps``."""
+        lr = self.lr_schedule(self._current_progress_remaining)
+        if self.num_timesteps < self.lr_warmup_steps:
+            lr *= self.num_timesteps / self.lr_warmup_steps
+        return lr
+
+    def _update_learning_rate(self, optimizers: list[th.optim.Optimizer] | th.optim.Optimizer) -> None:
+        # SB3's, with the warm-up: it logs and sets the value the update really uses.
+        lr = self.current_learning_rate()
+        self.logger.record("train/learning_rate", lr)
+        for optimizer in optimizers if isinstance(optimizers, list) else [optimizers]:
+            update_learning_rate(optimizer, lr)
 
     @property
     def partial_update_interval(self) -> int:

@@ -12,7 +12,8 @@
 # d_ff, residual ("add" | "gru"), l_seg (a summary every l_seg steps), l_sum (summary tokens), seg_jitter, dropout,
 # stream_window (streaming KV budget, in training and acting), tbptt_segments (the AC-TBTT baseline), direct_kv
 # (ablation). MemoPPO's own keys go at the top level: train_prefix ("window", the default | "grad" | "no_grad" |
-# "state"), prefix_grad_segments, window_grad, old_policy, max_history.
+# "state"), prefix_grad_segments, window_grad, reuse_prefix, old_policy, max_history, partial_updates,
+# lr_warmup_steps.
 #
 # "Not tuned yet" means: nobody has run a search or a full-budget training of this entry on this machine. Step
 # budgets marked "estimate" are guesses from the task's size. "Speed here" is env-steps/s of training measured with
