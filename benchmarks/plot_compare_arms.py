@@ -26,10 +26,15 @@ def main() -> None:
     parser.add_argument("--out", type=Path, required=True)
     parser.add_argument("--title", default="")
     parser.add_argument("--ylabel", default="eval return")
+    parser.add_argument("--columns", type=int, help="panels per row (default: all in one row)")
     args = parser.parse_args()
     arms = [a.rsplit("=", 1) for a in args.arms]
-    fig, axes = plt.subplots(1, len(arms), figsize=(3.6 * len(arms), 3.0), sharey=True, squeeze=False)
-    for ax, (label, folder) in zip(axes[0], arms, strict=True):
+    cols = min(args.columns or len(arms), len(arms))
+    rows = -(-len(arms) // cols)
+    fig, axes = plt.subplots(rows, cols, figsize=(3.6 * cols, 3.0 * rows), sharey=True, squeeze=False)
+    for ax in axes.flat[len(arms) :]:
+        ax.set_visible(False)
+    for ax, (label, folder) in zip(axes.flat, arms, strict=False):
         results = json.loads((Path(folder) / "results.json").read_text())
         for run in results["runs"]:
             evals = run.get("evaluations") or []
@@ -39,8 +44,9 @@ def main() -> None:
         ax.set_title(label, fontsize=9)
         ax.set_xlabel("env-steps")
         ax.grid(alpha=0.3)
-    axes[0][0].set_ylabel(args.ylabel)
-    axes[0][-1].legend(fontsize=7)
+    for row in axes:
+        row[0].set_ylabel(args.ylabel)
+    axes.flat[len(arms) - 1].legend(fontsize=7)
     fig.suptitle(args.title, fontsize=10)
     fig.tight_layout()
     args.out.parent.mkdir(parents=True, exist_ok=True)

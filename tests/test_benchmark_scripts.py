@@ -7,6 +7,7 @@ import importlib.util
 import math
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from sb3_memo.memo_ppo import MemoPPO
@@ -52,3 +53,51 @@ def test_entry_wall_time_schedules_follow_the_whole_budget():
         # learn(16) alone would update every call at progress 0; the budget's schedule goes down by a quarter a call.
         assert model._current_progress_remaining == pytest.approx(1 - rollout / 4)
         assert model.logger.name_to_value["train/learning_rate"] == pytest.approx(1e-3 * (1 - rollout / 4))
+
+
+@pytest.mark.parametrize("algo", ["memo", "lstm"])
+def test_ratio_by_position_records_every_loss_sample_of_every_epoch(algo):
+    from sb3_contrib import RecurrentPPO
+    from stable_baselines3.common.env_util import make_vec_env
+
+    ratios = load_script("ratio_by_position")
+    # One minibatch per epoch: the first epoch's ratio is 1 wherever the update's policy is the acting one.
+    settings = dict(n_steps=32, batch_size=64, n_epochs=3, seed=0)
+    if algo == "memo":
+        memory = dict(d_model=16, n_layers=1, n_heads=2, d_ff=32, l_seg=8, l_sum=2)
+        env = make_vec_env("CartPole-v1", n_envs=2, seed=0)
+        model = MemoPPO("MlpPolicy", env, policy_kwargs=dict(memory_kwargs=memory), **settings)
+    else:
+        model = RecurrentPPO("MlpLstmPolicy", make_vec_env("CartPole-v1", n_envs=2, seed=0), **settings)
+    record = ratios.record_ratios(model)
+    model.learn(128)
+    fields = {key: np.concatenate(value) for key, value in record.items()}
+    assert len(fields["log_ratio"]) == 2 * 3 * 32 * 2  # rollouts x epochs x n_steps x n_envs
+    assert sorted(set(fields["update"].tolist())) == [0, 1] and sorted(set(fields["epoch"].tolist())) == [0, 1, 2]
+    first = fields["epoch"] == 0
+    assert np.abs(fields["log_ratio"][first]).max() < 1e-4
+    assert np.abs(fields["log_ratio"][~first]).max() > 1e-4  # the later epochs follow the updated weights
+    for update in (0, 1):  # as the loss sees them: normalised over the minibatch
+        advantage = fields["advantage"][first & (fields["update"] == update)]
+        assert abs(advantage.mean()) < 1e-4 and abs(advantage.std(ddof=1) - 1) < 1e-3
+    steps = fields["trial_step"]
+    if algo == "memo":
+        assert steps.min() == 0 and (steps < 500).all()
+        # Each rollout's samples of one env come in time order: a trial step is the last one plus 1, or a new trial.
+        rows = steps[first].reshape(2, 2, 32)  # update, env, step (one minibatch holds both envs' rows)
+        gaps = np.diff(rows, axis=-1)
+        assert np.all((gaps == 1) | (rows[..., 1:] == 0))
+        # A trial carried into the next rollout goes on counting from the history.
+        assert np.all((rows[1, :, 0] == rows[0, :, -1] + 1) | (rows[1, :, 0] == 0))
+        assert (rows[1, :, 0] > 0).any()
+    else:
+        assert (steps == -1).all()
+
+
+def test_ratio_by_position_place_bins_cover_the_segment():
+    ratios = load_script("ratio_by_position")
+    for l_seg in (3, 16, 64, 100):
+        bins = ratios.place_bins(l_seg)
+        assert bins[0] == (0, 1) and bins[-1][1] == l_seg
+        assert all(a < b and b == c for (a, b), (c, _) in zip(bins, [*bins[1:], (bins[-1][1], None)], strict=True))
+    assert ratios.approx_kl(np.zeros(3)).tolist() == [0.0, 0.0, 0.0]
