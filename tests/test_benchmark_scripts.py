@@ -101,3 +101,32 @@ def test_ratio_by_position_place_bins_cover_the_segment():
         assert bins[0] == (0, 1) and bins[-1][1] == l_seg
         assert all(a < b and b == c for (a, b), (c, _) in zip(bins, [*bins[1:], (bins[-1][1], None)], strict=True))
     assert ratios.approx_kl(np.zeros(3)).tolist() == [0.0, 0.0, 0.0]
+
+
+@pytest.mark.parametrize("arm", ["none", "norm_off", "mlp_critic", "mlp_both"])
+def test_patched_arm_patches_acting_and_training_alike(arm):
+    import torch as th
+    from stable_baselines3.common.env_util import make_vec_env
+
+    patched, ratios = load_script("patched_arm"), load_script("ratio_by_position")
+    memory = dict(d_model=16, n_layers=1, n_heads=2, d_ff=32, l_seg=8, l_sum=2)
+    env = make_vec_env("CartPole-v1", n_envs=2, seed=0)
+    kwargs = dict(shared_memory=False, memory_kwargs=memory)
+    model = MemoPPO("MlpPolicy", env, policy_kwargs=kwargs, n_steps=32, batch_size=64, n_epochs=2, seed=0)
+    patched.patch_policy(model.policy, arm)
+    record = ratios.record_ratios(model)
+    model.learn(128)
+    fields = {key: np.concatenate(value) for key, value in record.items()}
+    # The first epoch re-runs the acting policy: a patch that missed one path would move its ratio off 1.
+    assert np.abs(fields["log_ratio"][fields["epoch"] == 0]).max() < 1e-4
+    x, lengths = th.randn(2, 5, 16), th.tensor([5, 3])
+    for name, core in (("actor", model.policy.memory), ("critic", model.policy.critic_memory)):
+        with th.no_grad():
+            y = core.forward_trials(x, lengths)[0]
+        assert th.allclose(y[0], th.tanh(x[0])) == (arm in ("mlp_both", f"mlp_{name}"))
+        assert (y[1, 3:] == 0).all()
+    if arm == "norm_off":
+        assert th.allclose(model.policy.memory.norm(x), x)
+    shared = MemoPPO("MlpPolicy", env, policy_kwargs=dict(memory_kwargs=memory), n_steps=32, batch_size=64)
+    with pytest.raises(ValueError, match="shared_memory=False"):
+        patched.patch_policy(shared.policy, "mlp_critic")
