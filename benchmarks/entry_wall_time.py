@@ -14,8 +14,6 @@ fixed-size workload cannot show. At the end, each model is evaluated over determ
 from __future__ import annotations
 
 import argparse
-import contextlib
-import io
 import json
 import tempfile
 
@@ -26,7 +24,6 @@ from stable_baselines3.common.vec_env import sync_envs_normalization
 
 from sb3_memo import compare
 from sb3_memo.bench.throughput import time_learn_interleaved
-from sb3_memo.compare.run import _experiment
 from sb3_memo.zoo import register_zoo
 
 
@@ -54,15 +51,13 @@ def main() -> None:
 
     th.set_num_threads(1)
     register_zoo()
-    compare_parser = argparse.ArgumentParser()
-    compare.add_arguments(compare_parser)
     with tempfile.TemporaryDirectory() as out:
-        argv = ["--env", args.env, "--algos", *args.algos, "--seeds", str(args.seed + 1), "--threads", "1", "--n-evals", "1"]
-        argv += ["--out", out, *(["--timesteps", str(args.timesteps)] if args.timesteps else [])]
+        argv = ["--env", args.env, "--algos", *args.algos, "--threads", "1"]
+        argv += ["--timesteps", str(args.timesteps)] if args.timesteps else []
         argv += ["--conf-dir", args.conf_dir] if args.conf_dir else []
-        specs = [spec for spec in compare.plan_runs(compare_parser.parse_args(argv)) if spec.seed == args.seed]
-        with contextlib.redirect_stdout(io.StringIO()):  # rl-zoo3 prints every entry's hyperparameters
-            built = [_experiment(spec, None, None) for spec in specs]
+        runs = compare.build_runs(argv, args.seed, out)
+        specs = [spec for spec, _, _ in runs]
+        built = [(manager, model) for _, manager, model in runs]
         models = [model for _, model in built]
         budget = specs[0].timesteps
         for model in models:

@@ -20,8 +20,6 @@ at the end. A patch applies in the acting and the training path alike. Arms:
 from __future__ import annotations
 
 import argparse
-import contextlib
-import io
 import json
 import tempfile
 import time
@@ -34,7 +32,6 @@ from stable_baselines3.common.vec_env import sync_envs_normalization
 from torch import nn
 
 from sb3_memo import compare
-from sb3_memo.compare.run import _experiment
 from sb3_memo.memory import MemoTransformer
 from sb3_memo.zoo import register_zoo
 
@@ -111,16 +108,12 @@ def main() -> None:
 
     th.set_num_threads(1)
     register_zoo()
-    compare_parser = argparse.ArgumentParser()
-    compare.add_arguments(compare_parser)
     with tempfile.TemporaryDirectory() as out:
-        argv = ["--env", args.env, "--algos", "memo_ppo", "--seeds", str(args.seed + 1), "--n-evals", "1", "--out", out]
+        argv = ["--env", args.env, "--algos", "memo_ppo"]
         argv += ["--timesteps", str(args.timesteps)] if args.timesteps else []
         argv += ["--conf-dir", args.conf_dir] if args.conf_dir else []
         argv += ["--params", *args.params] if args.params else []
-        spec = next(s for s in compare.plan_runs(compare_parser.parse_args(argv)) if s.seed == args.seed)
-        with contextlib.redirect_stdout(io.StringIO()):
-            manager, model = _experiment(spec, None, None)
+        [(spec, manager, model)] = compare.build_runs(argv, args.seed, out)
         patch_policy(model.policy, args.arm)
         eval_env = manager.create_envs(1, eval_env=True)
         evaluations: list[float] = []

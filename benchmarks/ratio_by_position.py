@@ -19,8 +19,6 @@ same seed's ``sb3-memo compare`` run; the final model is evaluated over 20 deter
 from __future__ import annotations
 
 import argparse
-import contextlib
-import io
 import itertools
 import json
 import tempfile
@@ -102,21 +100,16 @@ def train(args: argparse.Namespace) -> None:
     from stable_baselines3.common.vec_env import sync_envs_normalization
 
     from sb3_memo import compare
-    from sb3_memo.compare.run import _experiment
     from sb3_memo.zoo import register_zoo
 
     th.set_num_threads(1)
     register_zoo()
-    compare_parser = argparse.ArgumentParser()
-    compare.add_arguments(compare_parser)
     with tempfile.TemporaryDirectory() as out:
-        argv = ["--env", args.env, "--algos", args.algo, "--seeds", str(args.seed + 1), "--n-evals", "1", "--out", out]
+        argv = ["--env", args.env, "--algos", args.algo]
         argv += ["--timesteps", str(args.timesteps)] if args.timesteps else []
         argv += ["--conf-dir", args.conf_dir] if args.conf_dir else []
         argv += ["--params", *args.params] if args.params else []
-        spec = next(s for s in compare.plan_runs(compare_parser.parse_args(argv)) if s.seed == args.seed)
-        with contextlib.redirect_stdout(io.StringIO()):  # rl-zoo3 prints the hyperparameters
-            manager, model = _experiment(spec, None, None)
+        [(spec, manager, model)] = compare.build_runs(argv, args.seed, out)
         record = record_ratios(model)
         start = time.perf_counter()
         model.learn(spec.timesteps)

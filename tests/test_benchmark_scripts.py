@@ -130,3 +130,17 @@ def test_patched_arm_patches_acting_and_training_alike(arm):
     shared = MemoPPO("MlpPolicy", env, policy_kwargs=dict(memory_kwargs=memory), n_steps=32, batch_size=64)
     with pytest.raises(ValueError, match="shared_memory=False"):
         patched.patch_policy(shared.policy, "mlp_critic")
+
+
+def test_build_runs_builds_each_algo_of_one_seed_as_compare_does(tmp_path):
+    from sb3_contrib import RecurrentPPO
+
+    from sb3_memo import compare
+
+    argv = ["--env", "CartPoleNoVel-v1", "--algos", "memo_ppo", "ppo_lstm", "--timesteps", "2048"]
+    runs = compare.build_runs([*argv, "--params", "n_epochs:3"], 2, tmp_path)
+    assert [(spec.algo, spec.seed, spec.timesteps) for spec, _, _ in runs] == [("memo_ppo", 2, 2048), ("ppo_lstm", 2, 2048)]
+    (_, _, memo), (_, _, lstm) = runs
+    assert isinstance(memo, MemoPPO) and isinstance(lstm, RecurrentPPO)
+    assert memo.n_epochs == lstm.n_epochs == 3  # --params applied to every entry
+    assert memo.n_steps == lstm.n_steps == 32 and memo.seed == lstm.seed == 2  # the bundled entries, the seed

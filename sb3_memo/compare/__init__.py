@@ -70,6 +70,7 @@ from sb3_memo.compare.resume import (
 from sb3_memo.compare.run import (
     KILL_AFTER_EVALS_ENV,
     acting_config,
+    build_runs,
     make_eval_callback,
     report_to_parent,
     stream_window,
@@ -95,6 +96,7 @@ __all__ = [
     "acting_config",
     "add_arguments",
     "attach_checkpoints",
+    "build_runs",
     "common_episodes",
     "config_entry",
     "config_path",

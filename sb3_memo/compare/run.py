@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import io
 import os
 import resource
 import signal
@@ -290,6 +291,28 @@ def _experiment(spec: RunSpec, checkpoint: Path | None, prior: dict[str, Any] | 
         _continue_csv(logger, checkpoint / "progress.csv")
     model.set_logger(logger)
     return manager, model
+
+
+def build_runs(argv: list[str], seed: int, out: str | Path) -> list[tuple[RunSpec, Any, Any]]:
+    """
+    Build one seed's runs of an ``sb3-memo compare`` command in this process, untrained, exactly as compare builds
+    them: for scripts that time, patch or instrument a zoo entry (``benchmarks/``).
+
+    :param argv: compare's options without ``--seeds``, ``--n-evals`` and ``--out``, such as
+        ``["--env", "CartPoleNoVel-v1", "--algos", "memo_ppo", "--params", "frame_stack:2"]``.
+    :param seed: The seed to build.
+    :param out: The folder for the zoo's run folders and logs.
+    :return: ``(spec, manager, model)`` per algorithm, in ``--algos`` order, with rl-zoo3's ``ExperimentManager``.
+    """
+    from sb3_memo.compare.cli import add_arguments
+    from sb3_memo.compare.plan import plan_runs
+
+    parser = argparse.ArgumentParser()
+    add_arguments(parser)
+    args = parser.parse_args([*argv, "--seeds", str(seed + 1), "--n-evals", "1", "--out", str(out)])
+    specs = [spec for spec in plan_runs(args) if spec.seed == seed]
+    with contextlib.redirect_stdout(io.StringIO()):  # rl-zoo3 prints every entry's hyperparameters
+        return [(spec, *_experiment(spec, None, None)) for spec in specs]
 
 
 def _stream_evaluations(spec: RunSpec, model: Any, eval_env: Any, trial: bool) -> list[dict[str, Any]]:
