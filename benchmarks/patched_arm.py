@@ -20,6 +20,7 @@ at the end. A patch applies in the acting and the training path alike. Arms:
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import tempfile
 import time
@@ -102,13 +103,15 @@ def main() -> None:
     parser.add_argument("--eval-freq", type=int, default=12_500)
     parser.add_argument("--eval-episodes", type=int, default=20)
     parser.add_argument("--out", help="write the result as JSON here too")
+    parser.add_argument("--run-dir", help="keep the zoo's run folder here (its progress.csv has every train/ diagnostic)")
     args = parser.parse_args()
 
     import rl_zoo3.import_envs  # noqa: F401  (registers the zoo's envs)
 
     th.set_num_threads(1)
     register_zoo()
-    with tempfile.TemporaryDirectory() as out:
+    with contextlib.ExitStack() as stack:
+        out = args.run_dir or stack.enter_context(tempfile.TemporaryDirectory())
         argv = ["--env", args.env, "--algos", "memo_ppo"]
         argv += ["--timesteps", str(args.timesteps)] if args.timesteps else []
         argv += ["--conf-dir", args.conf_dir] if args.conf_dir else []
