@@ -67,6 +67,8 @@ def patch_policy(policy, arm: str) -> None:
     :param policy: The policy (with its own critic core, or one shared trunk).
     :param arm: One of ``ARMS``.
     """
+    if arm not in ARMS:
+        raise ValueError(f"Unknown arm {arm!r}: one of {ARMS}.")
     cores = {"actor": (policy.memory, policy.memory_in)}
     if policy.critic_memory is not None:
         cores["critic"] = (policy.critic_memory, policy.critic_memory_in)
@@ -88,8 +90,6 @@ def patch_policy(policy, arm: str) -> None:
             for module in core.modules():
                 if isinstance(module, nn.Linear):
                     module.reset_parameters()
-        elif arm != "none":
-            raise ValueError(f"Unknown arm {arm!r}: one of {ARMS}.")
 
 
 def main() -> None:

@@ -130,6 +130,8 @@ def test_patched_arm_patches_acting_and_training_alike(arm):
     shared = MemoPPO("MlpPolicy", env, policy_kwargs=dict(memory_kwargs=memory), n_steps=32, batch_size=64)
     with pytest.raises(ValueError, match="shared_memory=False"):
         patched.patch_policy(shared.policy, "mlp_critic")
+    with pytest.raises(ValueError, match="Unknown arm"):
+        patched.patch_policy(shared.policy, "mlp_head")
 
 
 def test_build_runs_builds_each_algo_of_one_seed_as_compare_does(tmp_path):
