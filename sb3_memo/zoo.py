@@ -431,6 +431,34 @@ def _zoo_subprocesses_through_bridge() -> Iterator[None]:
 
 
 # ------------------------------------------------------------------ CLI
+class StoreParams(argparse.Action):
+    """
+    rl-zoo3's ``StoreDict`` (``key:value`` pairs, each value evaluated as Python), with a clear error for a bad pair.
+
+    The syntax stays the zoo's, so ``--params`` takes what ``rl_zoo3.train --hyperparams`` takes. Where the zoo
+    would end in a raw traceback from ``eval`` (a pair without a colon, or a string not quoted as one), this names
+    the pair and the fix.
+    """
+
+    def __call__(self, parser: argparse.ArgumentParser, namespace: argparse.Namespace, values: Any, option_string=None):
+        import rl_zoo3.utils
+        from rl_zoo3.utils import StoreDict
+
+        for pair in values:
+            key, colon, value = pair.partition(":")
+            if not key or not colon:
+                parser.error(f"{option_string} {pair!r}: expected key:value, e.g. n_epochs:10")
+            try:
+                eval(value, vars(rl_zoo3.utils))  # the globals StoreDict evaluates in
+            except Exception as err:
+                parser.error(
+                    f"{option_string} {pair!r}: the value {value!r} is not a Python expression ({type(err).__name__}: "
+                    f"{err}). Values are evaluated as in rl-zoo3's --hyperparams: quote a string twice, e.g. "
+                    f"{key}:\"'{value}'\""
+                )
+        StoreDict(self.option_strings, self.dest, nargs=self.nargs)(parser, namespace, values, option_string)
+
+
 def _probe(argv: Sequence[str]) -> argparse.Namespace:
     """The ``train`` options the bridge itself needs, with the zoo's defaults; the zoo parses the rest."""
     from rl_zoo3.utils import StoreDict

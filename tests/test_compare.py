@@ -157,6 +157,35 @@ def test_bad_input_is_one_line_without_a_traceback(conf_dir, tmp_path, capsys, a
     assert not (tmp_path / "out").exists()
 
 
+@pytest.mark.parametrize("pair", ["learning_rate:lin_2.5e-4", "n_epochs", "gamma:0.99)"])
+def test_a_bad_params_pair_is_named_with_its_fix(capsys, pair):
+    import argparse
+
+    parser = argparse.ArgumentParser(prog="sb3-memo compare")
+    compare.add_arguments(parser)
+    with pytest.raises(SystemExit) as exit_:
+        parser.parse_args(["--env", "CartPoleNoVel-v1", "--params", "n_epochs:10", pair])
+    err = capsys.readouterr().err
+    assert exit_.value.code == 2 and "Traceback" not in err
+    assert f"--params {pair!r}" in err
+    key, colon, value = pair.partition(":")
+    assert (f"{key}:\"'{value}'\"" in err) if colon else ("expected key:value" in err)
+
+
+def test_params_take_what_rl_zoo3_hyperparams_take():
+    import argparse
+
+    from rl_zoo3.utils import StoreDict
+
+    pairs = ["learning_rate:'lin_2.5e-4'", "n_epochs:10", "policy_kwargs:dict(activation_fn=nn.ReLU, net_arch=[8])"]
+    ours, zoos = argparse.ArgumentParser(), argparse.ArgumentParser()
+    compare.add_arguments(ours)
+    zoos.add_argument("--params", nargs="+", action=StoreDict)
+    expected = zoos.parse_args(["--params", *pairs]).params
+    assert ours.parse_args(["--env", "CartPoleNoVel-v1", "--params", *pairs]).params == expected
+    assert expected["learning_rate"] == "lin_2.5e-4" and expected["n_epochs"] == 10
+
+
 def test_missing_entry_of_an_algo_without_a_default_pair_names_its_file(capsys):
     assert run_compare("--env", "sb3_memo/TMaze-v0", "--algos", "memo_ppo", "dqn") == 2
     err = capsys.readouterr().err

@@ -48,7 +48,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
     :param parser: The subcommand's parser.
     """
-    from rl_zoo3.utils import StoreDict
+    from sb3_memo.zoo import StoreParams
 
     parser.add_argument("--env", default=DEFAULT_ENV, help=f"env id (default {DEFAULT_ENV})")
     parser.add_argument(
@@ -84,7 +84,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--memory-steps", type=int, nargs="+", default=None, help="train_memory row: trial lengths (default 1024 4096 16384)"
     )
     parser.add_argument("--conf-dir", default=None, help="folder of memo_ppo.yml (default: the bundled zoo_configs/)")
-    parser.add_argument("--params", type=str, nargs="+", action=StoreDict, help="override hyperparameters of every run (k:v)")
+    parser.add_argument(
+        "--params", type=str, nargs="+", action=StoreParams, help="override hyperparameters of every run (k:v)"
+    )
     parser.add_argument("--out", default=None, help="output folder (default: runs/ablate/<env>-<time>)")
     parser.set_defaults(handler=main)
 

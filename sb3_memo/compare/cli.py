@@ -41,7 +41,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
     :param parser: The subcommand's parser.
     """
-    from rl_zoo3.utils import StoreDict
+    from sb3_memo.zoo import StoreParams
 
     parser.add_argument("--env", required=True, help="env id, e.g. sb3_memo/TMaze200-v0 or CartPoleNoVel-v1")
     parser.add_argument(
@@ -71,7 +71,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--conf-dir", default=None, help="folder of <algo>.yml zoo configs (default: the bundled zoo_configs/)"
     )
-    parser.add_argument("--params", type=str, nargs="+", action=StoreDict, help="override hyperparameters of every algo (k:v)")
+    parser.add_argument(
+        "--params", type=str, nargs="+", action=StoreParams, help="override hyperparameters of every algo (k:v)"
+    )
     parser.add_argument("--out", default=None, help="output folder (default: runs/compare/<env>-<time>)")
     parser.set_defaults(handler=main)
 
