@@ -3,9 +3,15 @@ The PPO diagnostics of every run in an ``sb3-memo compare`` folder, averaged ove
 
 Each run's ``progress.csv`` (SB3's logger) holds one row per update. This prints, per run and per phase
 (``--phases``, fractions of the budget), the mean approx-KL, clip fraction, clip range, entropy loss, explained
-variance and training episode return. Where an algo's PPO ratio does not start at 1 (MemoPPO with
-``old_policy="behaviour"`` and segment randomisation), approx-KL and clip fraction keep a floor as the learning
-rate decays; that is what this shows.
+variance, value loss and training episode return. For MemoPPO it adds the gradient's split between actor and
+critic after SB3's global ``max_grad_norm`` clip (``train/grad_norm/<module>``, logged as each update's mean over
+its optimizer steps): the actor's part (its memory core, input layer and action head), the critic's part (its own
+core and input layer, where it has them, and the value head), and the share of updates whose total norm reached
+the clip (within 2 %). The split is from per-update means, so it is approximate where the norm varies within an
+update; the heads' shared ``mlp_extractor`` counts in the total only.
+
+Where an algo's PPO ratio does not start at 1 (MemoPPO with ``old_policy="behaviour"`` and segment
+randomisation), approx-KL and clip fraction keep a floor as the learning rate decays; that is what this shows.
 
     python benchmarks/ppo_diagnostics.py runs/compare/CartPoleNoVel-v1-...
 """
@@ -25,16 +31,21 @@ COLUMNS = {
     "clip_range": "train/clip_range",
     "entropy": "train/entropy_loss",
     "expl_var": "train/explained_variance",
+    "value_loss": "train/value_loss",
     "ep_return": "rollout/ep_rew_mean",
 }
+ACTOR_MODULES = ("memory", "memory_in", "action_net")
+CRITIC_MODULES = ("critic_memory", "critic_memory_in", "value_net")
+GRADIENT_COLUMNS = ("actor_grad", "critic_grad", "clip_active")
 
 
-def phase_means(progress: Path, edges: list[float]) -> list[dict[str, float]]:
+def phase_means(progress: Path, edges: list[float], max_grad_norm: float = 0.5) -> list[dict[str, float]]:
     """
-    Mean of each of :data:`COLUMNS` over the updates of each phase.
+    Mean of each of :data:`COLUMNS` and :data:`GRADIENT_COLUMNS` over the updates of each phase.
 
     :param progress: A run's ``progress.csv``.
     :param edges: Phase edges as fractions of the run's last logged env-step, from 0 to 1.
+    :param max_grad_norm: The run's gradient clip, for ``clip_active``.
     :return: One dict per phase (NaN where a column has no value in it).
     """
     with progress.open() as f:
@@ -51,26 +62,51 @@ def phase_means(progress: Path, edges: list[float]) -> list[dict[str, float]]:
         phase = {}
         for name, key in COLUMNS.items():
             values = column(key)[inside] if key in (rows[0] if rows else {}) else np.array([])
-            phase[name] = float(np.nanmean(values)) if np.isfinite(values).any() else float("nan")
+            phase[name] = _mean(values)
+        phase.update(_gradient_split(rows, column, inside, max_grad_norm))
         means.append(phase)
     return means
 
 
+def _mean(values: np.ndarray) -> float:
+    return float(np.nanmean(values)) if np.isfinite(values).any() else float("nan")
+
+
+def _gradient_split(rows: list[dict[str, str]], column, inside: np.ndarray, max_grad_norm: float) -> dict[str, float]:
+    """The actor's and critic's parts of the clipped gradient norm, and the share of updates at the clip."""
+    logged = [key for key in (rows[0] if rows else {}) if key.startswith("train/grad_norm/")]
+    if not logged:
+        return dict.fromkeys(GRADIENT_COLUMNS, float("nan"))
+
+    def part(modules: list[str]) -> np.ndarray:
+        return np.sqrt(sum(column(key)[inside] ** 2 for key in modules)) if modules else np.full(inside.sum(), np.nan)
+
+    total = part(logged)
+    updates = np.isfinite(total)
+    return dict(
+        actor_grad=_mean(part([f"train/grad_norm/{m}" for m in ACTOR_MODULES if f"train/grad_norm/{m}" in logged])),
+        critic_grad=_mean(part([f"train/grad_norm/{m}" for m in CRITIC_MODULES if f"train/grad_norm/{m}" in logged])),
+        clip_active=float((total[updates] >= 0.98 * max_grad_norm).mean()) if updates.any() else float("nan"),
+    )
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("folder", help="an sb3-memo compare output folder")
+    parser.add_argument("folder", help="an sb3-memo compare output folder (or a run folder kept by patched_arm.py)")
     parser.add_argument("--phases", type=float, nargs="+", default=[0.25, 0.5, 0.75, 0.9], help="inner phase edges")
+    parser.add_argument("--max-grad-norm", type=float, default=0.5, help="the runs' gradient clip (SB3's default 0.5)")
     args = parser.parse_args()
     edges = [0.0, *sorted(args.phases), 1.0]
     files = sorted(Path(args.folder).glob("zoo/seed*/*/*/progress.csv"))
     if not files:
         raise SystemExit(f"no zoo/seed*/<algo>/<env>/progress.csv under {args.folder}")
-    header = "phase".ljust(12) + "".join(name.rjust(11) for name in COLUMNS)
+    names = [*COLUMNS, *GRADIENT_COLUMNS]
+    header = "phase".ljust(12) + "".join(name.rjust(12) for name in names)
     for progress in files:
         seed, algo = progress.parts[-4], progress.parts[-3]
         print(f"{algo} {seed}\n  {header}")
-        for (lo, hi), phase in zip(itertools.pairwise(edges), phase_means(progress, edges), strict=True):
-            cells = "".join(f"{phase[name]:11.4g}" for name in COLUMNS)
+        for (lo, hi), phase in zip(itertools.pairwise(edges), phase_means(progress, edges, args.max_grad_norm), strict=True):
+            cells = "".join(f"{phase[name]:12.4g}" for name in names)
             print(f"  {f'{lo:.2f}-{hi:.2f}':12}{cells}")
 
 

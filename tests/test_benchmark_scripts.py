@@ -36,6 +36,30 @@ def test_ppo_diagnostics_average_each_phase_of_the_budget(tmp_path):
     assert math.isnan(first["ep_return"]) and math.isnan(second["clip_frac"])  # empty, and not logged at all
 
 
+def test_ppo_diagnostics_split_the_clipped_gradient_between_actor_and_critic(tmp_path):
+    diagnostics = load_script("ppo_diagnostics")
+    progress = tmp_path / "progress.csv"
+    modules = ["memory", "action_net", "critic_memory", "value_net", "mlp_extractor"]
+    with progress.open("w", newline="") as f:
+        writer = csv.DictWriter(f, ["time/total_timesteps", *(f"train/grad_norm/{m}" for m in modules)])
+        writer.writeheader()
+        # Actor 0.3, then 0.4 (0.24 and 0.32 summed as squares); critic 0.4, then 0.3: both totals 0.5, at the
+        # clip. Then an update far below it, where mlp_extractor counts in the total only.
+        for step, norms in [
+            (100, [0.3, 0.0, 0.4, 0.0, 0.0]),
+            (200, [0.24, 0.32, 0.3, 0.0, 0.0]),
+            (300, [0.0, 0.1, 0.0, 0.1, 0.1]),
+        ]:
+            writer.writerow(
+                {"time/total_timesteps": step, **{f"train/grad_norm/{m}": n for m, n in zip(modules, norms, strict=True)}}
+            )
+    first, second = diagnostics.phase_means(progress, [0.0, 0.7, 1.0])
+    assert first["actor_grad"] == pytest.approx((0.3 + 0.4) / 2) and first["critic_grad"] == pytest.approx((0.4 + 0.3) / 2)
+    assert first["clip_active"] == 1.0 and second["clip_active"] == 0.0
+    assert diagnostics.phase_means(progress, [0.0, 1.0], max_grad_norm=5.0)[0]["clip_active"] == 0.0
+    assert math.isnan(second["value_loss"])  # not logged
+
+
 def test_entry_wall_time_schedules_follow_the_whole_budget():
     wall_time = load_script("entry_wall_time")
     model = MemoPPO(
