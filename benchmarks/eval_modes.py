@@ -3,12 +3,16 @@ Evaluate the final models of a ``sb3-memo compare`` folder with deterministic an
 
 A deterministic evaluation far below the training return (and below a sampled evaluation) means the policy is
 right for some observations and undecided for others: argmax then turns "undecided" into a fixed wrong answer.
-This separates that from an evaluation bug or a train/eval mismatch.
+A sampled evaluation far below the deterministic one means the policy's sampled actions, the ones it trains
+on, fail where its argmax holds. Comparing the sampled evaluation with the last training episodes (the run's
+monitor files) separates that from a difference between training-time acting and a fresh evaluation.
 
     python benchmarks/eval_modes.py runs/compare/<env>-<time> --episodes 40
 
-Prints one line per run: algo, seed, the deterministic and the sampled mean return, and the last training
-return (``rollout/ep_rew_mean`` of the run's ``progress.csv``).
+Every algo of the folder is evaluated (``--algos`` picks some), with the run's ``VecNormalize`` statistics where
+it kept them (frozen, rewards in the env's units). Prints one line per run: algo, seed, the deterministic and the
+sampled mean return, the mean return of the run's last ``--last`` training episodes (its monitor files) and the
+last ``rollout/ep_rew_mean`` of its ``progress.csv``.
 """
 
 from __future__ import annotations
@@ -23,9 +27,11 @@ import rl_zoo3.import_envs  # noqa: F401  (registers CartPoleNoVel-v1 and the ot
 import torch as th
 from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.evaluation import evaluate_policy
+from stable_baselines3.common.monitor import get_monitor_files, load_results
+from stable_baselines3.common.vec_env import VecEnv, VecNormalize
 
 import sb3_memo  # noqa: F401  (registers the sb3_memo/... env ids)
-from sb3_memo import MemoPPO
+from sb3_memo.zoo import register_zoo
 
 
 def last_training_return(run_dir: Path) -> float:
@@ -35,28 +41,54 @@ def last_training_return(run_dir: Path) -> float:
     return values[-1] if values else float("nan")
 
 
+def last_monitor_returns(run_dir: Path, n: int) -> np.ndarray:
+    """The returns of the run's last ``n`` training episodes over all its envs, by end time (its monitor files)."""
+    if not get_monitor_files(str(run_dir)):
+        return np.array([])
+    return load_results(str(run_dir))["r"].to_numpy()[-n:]
+
+
+def make_eval_env(env_id: str, model_path: Path, seed: int) -> VecEnv:
+    """One env as the run saw it: with its frozen ``VecNormalize`` statistics where it kept them."""
+    env = make_vec_env(env_id, n_envs=1, seed=seed)
+    stats = model_path.with_suffix("") / "vecnormalize.pkl"
+    if stats.is_file():
+        env = VecNormalize.load(str(stats), env)
+        env.training, env.norm_reward = False, False
+    return env
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("folder", type=Path, help="the --out folder of a compare")
+    parser.add_argument("--algos", nargs="+", default=None, help="algos to evaluate (default: every algo of the folder)")
     parser.add_argument("--episodes", type=int, default=40, help="episodes per evaluation mode")
+    parser.add_argument("--last", type=int, default=40, help="training episodes (the last ones) to average")
     parser.add_argument("--seed", type=int, default=123, help="seed of the evaluation env")
     args = parser.parse_args()
     th.set_num_threads(1)
+    register_zoo()
+    from rl_zoo3 import ALGOS
+
     env_id = json.loads((args.folder / "results.json").read_text())["env"]
-    for path in sorted(args.folder.glob("zoo/seed*/memo_*/*/*.zip")):
-        if path.stem.startswith(("rl_model_", "best_model")):
+    for path in sorted(args.folder.glob("zoo/seed*/*/*/*.zip")):
+        algo = path.parents[1].name
+        if path.stem.startswith(("rl_model_", "best_model")) or (args.algos and algo not in args.algos):
             continue
-        model = MemoPPO.load(path, device="cpu")
-        env = make_vec_env(env_id, n_envs=1, seed=args.seed)
+        model = ALGOS[algo].load(path, device="cpu")
         means = []
         for deterministic in (True, False):
+            env = make_eval_env(env_id, path, args.seed)
             rewards, _ = evaluate_policy(
                 model, env, n_eval_episodes=args.episodes, deterministic=deterministic, return_episode_rewards=True, warn=False
             )
             means.append(float(np.mean(rewards)))
-        seed = path.parents[2].name
-        train = last_training_return(path.parent)
-        print(f"{path.parents[1].name} {seed}: deterministic {means[0]:.3f}, sampled {means[1]:.3f}, training {train:.3f}")
+        monitor = last_monitor_returns(path.parent, args.last)
+        print(
+            f"{algo} {path.parents[2].name}: deterministic {means[0]:.3f}, sampled {means[1]:.3f}, "
+            f"last {len(monitor)} training episodes {monitor.mean() if len(monitor) else float('nan'):.3f}, "
+            f"ep_rew_mean {last_training_return(path.parent):.3f}"
+        )
 
 
 if __name__ == "__main__":

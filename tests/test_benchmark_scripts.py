@@ -170,3 +170,32 @@ def test_build_runs_builds_each_algo_of_one_seed_as_compare_does(tmp_path):
     assert isinstance(memo, MemoPPO) and isinstance(lstm, RecurrentPPO)
     assert memo.n_epochs == lstm.n_epochs == 3  # --params applied to every entry
     assert memo.n_steps == lstm.n_steps == 32 and memo.seed == lstm.seed == 2  # the bundled entries, the seed
+
+
+def test_eval_modes_reads_the_last_training_episodes_and_the_runs_normalisation(tmp_path):
+    from stable_baselines3.common.env_util import make_vec_env
+    from stable_baselines3.common.vec_env import VecNormalize
+
+    eval_modes = load_script("eval_modes")
+    run_dir = tmp_path / "CartPole-v1_1"
+    env = VecNormalize(make_vec_env("CartPole-v1", n_envs=2, seed=0, monitor_dir=str(run_dir)), norm_reward=False)
+    env.reset()
+    done_returns, totals, rng = [], np.zeros(2), np.random.default_rng(0)
+    while len(done_returns) < 7:
+        dones = env.step(rng.integers(0, 2, size=2))[2]
+        totals += env.get_original_reward()
+        done_returns += totals[dones].tolist()  # env 0 before env 1 where both end on one step
+        totals[dones] = 0.0
+    # The last episodes by end time, over both envs' monitor files; nothing without monitor files.
+    last = eval_modes.last_monitor_returns(run_dir, 4)
+    assert sorted(last.tolist()) == sorted(done_returns[-4:]) and len(last) == 4
+    assert len(eval_modes.last_monitor_returns(tmp_path, 4)) == 0
+
+    # The run's VecNormalize statistics, frozen and without reward scaling; a plain env without them.
+    model_path = run_dir / "CartPole-v1.zip"
+    (run_dir / "CartPole-v1").mkdir()
+    env.save(str(run_dir / "CartPole-v1" / "vecnormalize.pkl"))
+    loaded = eval_modes.make_eval_env("CartPole-v1", model_path, seed=1)
+    assert isinstance(loaded, VecNormalize) and not loaded.training and not loaded.norm_reward
+    np.testing.assert_allclose(loaded.obs_rms.mean, env.obs_rms.mean)
+    assert not isinstance(eval_modes.make_eval_env("CartPole-v1", tmp_path / "other.zip", seed=1), VecNormalize)
