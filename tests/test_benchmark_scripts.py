@@ -199,3 +199,35 @@ def test_eval_modes_reads_the_last_training_episodes_and_the_runs_normalisation(
     assert isinstance(loaded, VecNormalize) and not loaded.training and not loaded.norm_reward
     np.testing.assert_allclose(loaded.obs_rms.mean, env.obs_rms.mean)
     assert not isinstance(eval_modes.make_eval_env("CartPole-v1", tmp_path / "other.zip", seed=1), VecNormalize)
+
+
+def _write_monitor(path: Path, episodes: list[tuple[float, int]]) -> None:
+    with path.open("w") as f:
+        f.write('#{"t_start": 0.0, "env_id": "CartPole-v1"}\nr,l,t\n')
+        f.writelines(f"{r},{length},{i}.0\n" for i, (r, length) in enumerate(episodes))
+
+
+def test_training_curves_place_each_episode_at_the_runs_env_steps(tmp_path):
+    curves = load_script("training_curves")
+    algo_dir = tmp_path / "compare" / "zoo" / "seed0" / "memo_ppo"
+    old, run = algo_dir / "CartPole-v1_1", algo_dir / "CartPole-v1_2"
+    for folder in (old, run):
+        folder.mkdir(parents=True)
+    _write_monitor(old / "0.monitor.csv", [(1.0, 10)])  # an earlier run of the seed: left out
+    # Two envs stepping together: env 0's episodes end at its steps 10, 30, 40, env 1's at 25 and 45.
+    _write_monitor(run / "0.monitor.csv", [(10.0, 10), (20.0, 20), (500.0, 10)])
+    _write_monitor(run / "1.monitor.csv", [(25.0, 25), (500.0, 20)])
+    assert curves.run_dirs(tmp_path / "compare") == [run]
+    assert curves.group_of(tmp_path / "compare", run) == "compare/memo_ppo"
+    steps, returns = curves.monitor_episodes(run)
+    np.testing.assert_array_equal(steps, [20, 50, 60, 80, 90])
+    np.testing.assert_array_equal(returns, [10, 25, 20, 500, 500])
+    assert curves.window_means(steps, returns, np.array([0, 50, 100])) == [17.5, 340.0]
+    assert math.isnan(curves.window_means(steps, returns, np.array([0, 10, 100]))[0])
+    assert curves.first_reach(steps, returns, 340.0, 3) == 90  # mean of 20, 500, 500
+    assert curves.first_reach(steps, returns, 600.0, 3) is None and curves.first_reach(steps, returns, 0.0, 6) is None
+    # patched_arm.py folders: one run folder per arm and seed, grouped by arm.
+    arm_run = tmp_path / "arms" / "run-none-s3" / "zoo" / "seed3" / "memo_ppo" / "CartPole-v1_1"
+    arm_run.mkdir(parents=True)
+    _write_monitor(arm_run / "0.monitor.csv", [(1.0, 5)])
+    assert curves.group_of(tmp_path / "arms", curves.run_dirs(tmp_path / "arms")[0]) == "run-none/memo_ppo"
