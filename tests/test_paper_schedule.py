@@ -292,7 +292,7 @@ def test_the_last_part_of_a_rollout_is_acted_with_the_last_partial_update(prefix
 
 def test_full_update_after_partial_updates_recomputes_the_old_policy():
     """The full update's old log-probabilities are the pre-update weights', for steps acted before partial updates."""
-    model = make_model(ragged_env(), partial_updates=2, learning_rate=1e-2)
+    model = make_model(ragged_env(), partial_updates=2, learning_rate=1e-2, old_policy="update")
     collect(model)
     buffer = model.rollout_buffer
     acted = buffer.log_probs.copy()
@@ -302,6 +302,20 @@ def test_full_update_after_partial_updates_recomputes_the_old_policy():
     assert not np.allclose(buffer.log_probs[:4], acted[:4], atol=TOL)  # acted before the first partial update
     np.testing.assert_allclose(buffer.log_probs[8:], acted[8:], atol=TOL)  # acted with these weights
     assert recompute_matches_acting(model) == 12 * model.n_envs
+
+
+@pytest.mark.parametrize("old_policy", ["update", "behaviour"])
+def test_only_update_recomputes_the_old_policy_of_the_full_update(old_policy):
+    """The full update after partial updates recomputes the stale old policy with ``"update"``; the default keeps it."""
+    model = make_model(ragged_env(), partial_updates=2, old_policy=old_policy)
+    collect(model)
+    recomputed, recompute = [], model._recompute_old_policy
+    model._recompute_old_policy = lambda: (recomputed.append(True), recompute())
+    acted = model.rollout_buffer.log_probs.copy()
+    model.train()
+    assert recomputed == ([True] if old_policy == "update" else [])
+    if old_policy == "behaviour":
+        np.testing.assert_array_equal(model.rollout_buffer.log_probs, acted)  # the acting ones, as the paper's code
 
 
 @pytest.mark.parametrize("flatten", [True, False])

@@ -227,11 +227,12 @@ def test_no_grad_prefix_changes_gradients_not_values(segment):
 
 
 def test_learn_logs_the_behaviour_gap_and_releases_the_segmentation():
-    model = make_model("window", seg_jitter=0.5, verbose=0)
+    model = make_model("window", seg_jitter=0.5, old_policy="update", verbose=0)
     model.learn(2 * N_STEPS * 2)
     assert model.policy.update_segment_lengths is None
     assert model.logger.name_to_value["train/old_log_prob_gap"] >= 0.0
-    model = make_model("window", seg_jitter=0.5, old_policy="behaviour")
+    model = make_model("window", seg_jitter=0.5)  # the default, "behaviour"
+    assert model.old_policy == "behaviour"
     model.learn(2 * N_STEPS * 2)
     assert "train/old_log_prob_gap" not in model.logger.name_to_value
 

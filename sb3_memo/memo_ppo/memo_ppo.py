@@ -116,15 +116,17 @@ class MemoPPO(RecurrentPPO):
         ``False`` (the default) re-runs it with the current weights in every epoch.
     :param max_history: Most steps of trial history kept per env (``None``: unbounded); truncation is
         logged under ``memory/history_truncated_steps``.
-    :param old_policy: Where PPO's "old" log-probabilities and values come from. ``"update"``: each update
-        draws one training segment length per memory core (segment-length randomisation, ``seg_jitter``),
-        keeps it for all its epochs, and first recomputes the old log-probabilities and values under that
-        segmentation with the pre-update weights (one extra forward pass without gradients, skipped when
-        ``seg_jitter=0``: the acting log-probabilities are then already the update's), so the PPO ratio
-        starts at exactly 1. ``"behaviour"``: the acting log-probabilities (fixed ``l_seg``), with a
-        new segment length drawn for every minibatch; the ratio then starts away from 1 wherever the
-        training segmentation changes the output. Both log ``train/old_log_prob_gap`` (mean absolute
-        difference between the acting and the recomputed log-probabilities, ``"update"`` only).
+    :param old_policy: Where PPO's "old" log-probabilities and values come from. It matters only with
+        segment-length randomisation (``seg_jitter > 0``) or ``partial_updates``. ``"behaviour"`` (the default, as
+        in the paper's code): the acting log-probabilities and values (fixed ``l_seg``), with a new training
+        segment length drawn for every minibatch; PPO's ratio then starts away from 1 wherever the training
+        segmentation changes the output. ``"update"``: each update draws one training segment length per memory
+        core, keeps it for all its epochs, and first recomputes the old log-probabilities and values under that
+        segmentation with the pre-update weights (one extra forward pass without gradients), so the ratio starts
+        at exactly 1; after partial updates, the full update also recomputes those of the steps acted before
+        them. ``"update"`` logs ``train/old_log_prob_gap`` (mean absolute difference between the acting and the
+        recomputed log-probabilities) and ``train/old_ratio_clipped``. On the randomised zoo entries measured,
+        ``"behaviour"`` learned better (the docs' measurement log).
     :param refresh: Re-encode ongoing trials from their history after each update (turn off only to
         measure its value: acting then uses a cache computed with older weights).
     :param gae_boundary: Where returns and advantages stop bootstrapping. ``"trial"`` (the default): only at
@@ -194,7 +196,7 @@ class MemoPPO(RecurrentPPO):
         reuse_prefix: bool = False,
         max_history: int | None = None,
         refresh: bool = True,
-        old_policy: str = "update",
+        old_policy: str = "behaviour",
         gae_boundary: str = "trial",
         partial_updates: int = 0,
         lr_warmup_steps: int = 0,
