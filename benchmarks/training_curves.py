@@ -34,6 +34,8 @@ def monitor_episodes(run_dir: Path) -> tuple[np.ndarray, np.ndarray]:
     :param run_dir: A folder holding one ``<i>.monitor.csv`` per env.
     :return: ``(steps, returns)``: each episode's end in env-steps of the whole run, and its return.
     """
+    # Read file by file, not with SB3's load_results: that merges the envs' files, and an episode's env-steps
+    # come from its own env's lengths.
     files = sorted(run_dir.glob("*.monitor.csv"))
     steps, returns = [], []
     for path in files:
