@@ -13,7 +13,14 @@ update; the heads' shared ``mlp_extractor`` counts in the total only.
 Where an algo's PPO ratio does not start at 1 (MemoPPO with ``old_policy="behaviour"`` and segment
 randomisation), approx-KL and clip fraction keep a floor as the learning rate decays; that is what this shows.
 
+``--outliers`` prints instead, per run, how many updates were outliers of the kind a phase mean hides: an
+approx-KL above ``--kl`` (a few samples with a very large log-ratio), a mean entropy below ``--entropy`` nats (a
+policy that has nearly stopped exploring) and a policy-gradient loss above ``--pg-loss`` (SB3's clipped
+objective leaves a sample's ratio unbounded where its advantage is negative, so a few such samples can dominate
+an update).
+
     python benchmarks/ppo_diagnostics.py runs/compare/CartPoleNoVel-v1-...
+    python benchmarks/ppo_diagnostics.py runs/compare/CartPoleNoVel-v1-... --outliers
 """
 
 from __future__ import annotations
@@ -68,6 +75,31 @@ def phase_means(progress: Path, edges: list[float], max_grad_norm: float = 0.5) 
     return means
 
 
+def outlier_updates(progress: Path, kl: float = 0.1, entropy: float = 0.1, pg_loss: float = 0.02) -> dict[str, int]:
+    """
+    How many of a run's updates had an approx-KL above ``kl``, a mean entropy below ``entropy`` and a
+    policy-gradient loss above ``pg_loss``.
+
+    :param progress: A run's ``progress.csv``.
+    :param kl: The approx-KL bound.
+    :param entropy: The entropy bound, in nats (SB3 logs ``train/entropy_loss``, the negative mean entropy).
+    :param pg_loss: The policy-gradient loss bound.
+    :return: ``updates`` (rows with an approx-KL), ``kl``, ``entropy`` and ``pg_loss`` counts.
+    """
+    with progress.open() as f:
+        rows = [r for r in csv.DictReader(f) if r.get("train/approx_kl") not in (None, "")]
+
+    def count(key: str, outside) -> int:
+        return sum(1 for r in rows if r.get(key) not in (None, "") and outside(float(r[key])))
+
+    return dict(
+        updates=len(rows),
+        kl=count("train/approx_kl", lambda v: v > kl),
+        entropy=count("train/entropy_loss", lambda v: -v < entropy),
+        pg_loss=count("train/policy_gradient_loss", lambda v: v > pg_loss),
+    )
+
+
 def _mean(values: np.ndarray) -> float:
     return float(np.nanmean(values)) if np.isfinite(values).any() else float("nan")
 
@@ -95,11 +127,22 @@ def main() -> None:
     parser.add_argument("folder", help="an sb3-memo compare output folder (or a run folder kept by patched_arm.py)")
     parser.add_argument("--phases", type=float, nargs="+", default=[0.25, 0.5, 0.75, 0.9], help="inner phase edges")
     parser.add_argument("--max-grad-norm", type=float, default=0.5, help="the runs' gradient clip (SB3's default 0.5)")
+    parser.add_argument("--outliers", action="store_true", help="count each run's outlier updates instead")
+    parser.add_argument("--kl", type=float, default=0.1, help="with --outliers: the approx-KL bound")
+    parser.add_argument("--entropy", type=float, default=0.1, help="with --outliers: the entropy bound (nats)")
+    parser.add_argument("--pg-loss", type=float, default=0.02, help="with --outliers: the policy-gradient loss bound")
     args = parser.parse_args()
     edges = [0.0, *sorted(args.phases), 1.0]
     files = sorted(Path(args.folder).glob("zoo/seed*/*/*/progress.csv"))
     if not files:
         raise SystemExit(f"no zoo/seed*/<algo>/<env>/progress.csv under {args.folder}")
+    if args.outliers:
+        print(f"updates with approx-KL > {args.kl}, entropy < {args.entropy}, policy-gradient loss > {args.pg_loss}")
+        for progress in files:
+            counts = outlier_updates(progress, args.kl, args.entropy, args.pg_loss)
+            label = f"{progress.parts[-3]} {progress.parts[-4]} ({progress.parts[-2]})"
+            print(f"  {label:44} of {counts['updates']}: {counts['kl']:4d} {counts['entropy']:4d} {counts['pg_loss']:4d}")
+        return
     names = [*COLUMNS, *GRADIENT_COLUMNS]
     header = "phase".ljust(12) + "".join(name.rjust(12) for name in names)
     for progress in files:

@@ -36,6 +36,22 @@ def test_ppo_diagnostics_average_each_phase_of_the_budget(tmp_path):
     assert math.isnan(first["ep_return"]) and math.isnan(second["clip_frac"])  # empty, and not logged at all
 
 
+def test_ppo_diagnostics_count_the_outlier_updates(tmp_path):
+    diagnostics = load_script("ppo_diagnostics")
+    progress = tmp_path / "progress.csv"
+    keys = ["time/total_timesteps", "train/approx_kl", "train/entropy_loss", "train/policy_gradient_loss"]
+    with progress.open("w", newline="") as f:
+        writer = csv.DictWriter(f, keys)
+        writer.writeheader()
+        writer.writerow({"time/total_timesteps": 100})  # before the first update: not an update
+        for step, kl, entropy_loss, pg in [(200, 0.3, -0.05, 0.1), (300, 0.01, -0.6, -0.01), (400, 0.12, -0.09, 0.0)]:
+            writer.writerow(dict(zip(keys, [step, kl, entropy_loss, pg], strict=True)))
+    assert diagnostics.outlier_updates(progress) == dict(updates=3, kl=2, entropy=2, pg_loss=1)
+    assert diagnostics.outlier_updates(progress, kl=0.2, entropy=0.01, pg_loss=-0.05) == dict(
+        updates=3, kl=1, entropy=0, pg_loss=3
+    )
+
+
 def test_ppo_diagnostics_split_the_clipped_gradient_between_actor_and_critic(tmp_path):
     diagnostics = load_script("ppo_diagnostics")
     progress = tmp_path / "progress.csv"
