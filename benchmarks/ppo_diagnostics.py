@@ -1,14 +1,14 @@
 """
 The PPO diagnostics of every run in an ``sb3-memo compare`` folder, averaged over phases of training.
 
-Each run's ``progress.csv`` (SB3's logger) holds one row per update. This prints, per run and per phase
-(``--phases``, fractions of the budget), the mean approx-KL, clip fraction, clip range, entropy loss, explained
-variance, value loss and training episode return. For MemoPPO it adds the gradient's split between actor and
-critic after SB3's global ``max_grad_norm`` clip (``train/grad_norm/<module>``, logged as each update's mean over
-its optimizer steps): the actor's part (its memory core, input layer and action head), the critic's part (its own
-core and input layer, where it has them, and the value head), and the share of updates whose total norm reached
-the clip (within 2 %). The split is from per-update means, so it is approximate where the norm varies within an
-update; the heads' shared ``mlp_extractor`` counts in the total only.
+Each run's ``progress.csv`` (SB3's logger; of a seed's reruns only the newest) holds one row per update. This
+prints, per run and per phase (``--phases``, fractions of the budget), the mean approx-KL, clip fraction, clip
+range, entropy loss, explained variance, value loss and training episode return. For MemoPPO it adds the gradient's
+split between actor and critic after SB3's global ``max_grad_norm`` clip (``train/grad_norm/<module>``, logged as
+each update's mean over its optimizer steps): the actor's part (its memory core, input layer and action head), the
+critic's part (its own core and input layer, where it has them, and the value head), and the share of updates whose
+total norm reached the clip (within 2 %). The split is from per-update means, so it is approximate where the norm
+varies within an update; the heads' shared ``mlp_extractor`` counts in the total only.
 
 Where an algo's PPO ratio does not start at 1 (MemoPPO with ``old_policy="behaviour"`` and segment
 randomisation), approx-KL and clip fraction keep a floor as the learning rate decays; that is what this shows.
@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import importlib.util
 import itertools
 from pathlib import Path
 
@@ -44,6 +45,17 @@ COLUMNS = {
 ACTOR_MODULES = ("memory", "memory_in", "action_net")
 CRITIC_MODULES = ("critic_memory", "critic_memory_in", "value_net")
 GRADIENT_COLUMNS = ("actor_grad", "critic_grad", "clip_active")
+
+
+def progress_files(folder: Path) -> list[Path]:
+    """
+    The ``progress.csv`` of every run under ``folder``, one per seed and algo: a seed's newest rerun (``<env>_2``
+    over ``<env>_1``), by the rule of ``training_curves.py``, which this reuses.
+    """
+    spec = importlib.util.spec_from_file_location("training_curves", Path(__file__).with_name("training_curves.py"))
+    curves = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(curves)
+    return [run / "progress.csv" for run in curves.run_dirs(folder) if (run / "progress.csv").is_file()]
 
 
 def phase_means(progress: Path, edges: list[float], max_grad_norm: float = 0.5) -> list[dict[str, float]]:
@@ -133,7 +145,7 @@ def main() -> None:
     parser.add_argument("--pg-loss", type=float, default=0.02, help="with --outliers: the policy-gradient loss bound")
     args = parser.parse_args()
     edges = [0.0, *sorted(args.phases), 1.0]
-    files = sorted(Path(args.folder).glob("zoo/seed*/*/*/progress.csv"))
+    files = progress_files(Path(args.folder))
     if not files:
         raise SystemExit(f"no zoo/seed*/<algo>/<env>/progress.csv under {args.folder}")
     if args.outliers:

@@ -52,6 +52,17 @@ def test_ppo_diagnostics_count_the_outlier_updates(tmp_path):
     )
 
 
+def test_ppo_diagnostics_read_each_seeds_newest_rerun(tmp_path):
+    diagnostics = load_script("ppo_diagnostics")
+    seed0 = tmp_path / "zoo" / "seed0" / "memo_ppo"
+    runs = [seed0 / "CartPole-v1_1", seed0 / "CartPole-v1_2", tmp_path / "zoo" / "seed1" / "memo_ppo" / "CartPole-v1_1"]
+    for run in runs:
+        run.mkdir(parents=True)
+        _write_monitor(run / "0.monitor.csv", [(1.0, 10)])
+        (run / "progress.csv").write_text("time/total_timesteps\n100\n")
+    assert diagnostics.progress_files(tmp_path) == [runs[1] / "progress.csv", runs[2] / "progress.csv"]
+
+
 def test_ppo_diagnostics_split_the_clipped_gradient_between_actor_and_critic(tmp_path):
     diagnostics = load_script("ppo_diagnostics")
     progress = tmp_path / "progress.csv"
