@@ -258,3 +258,30 @@ def test_training_curves_place_each_episode_at_the_runs_env_steps(tmp_path):
     arm_run.mkdir(parents=True)
     _write_monitor(arm_run / "0.monitor.csv", [(1.0, 5)])
     assert curves.group_of(tmp_path / "arms", curves.run_dirs(tmp_path / "arms")[0]) == "run-none/memo_ppo"
+
+
+def test_icl_gain_per_trial_and_by_episode():
+    icl = load_script("icl_gain")
+    trials = [[0.0, 1.0, 1.0], [1.0], [2.0, 0.0, 0.0, 5.0]]
+    # Episodes 2..3 count: the single-episode trial has no gain, the fourth episode is past the cut.
+    np.testing.assert_allclose(icl.trial_gains(trials, episodes=3), [1.0, -2.0])
+    np.testing.assert_allclose(icl.trial_gains(trials, episodes=4), [1.0, 5.0 / 3 - 2.0])
+    assert icl.by_episode(trials, episodes=5) == [1.0, 0.5, 0.5, 5.0]
+
+
+def test_icl_gain_evaluates_one_new_task_per_trial():
+    import gymnasium as gym
+    from stable_baselines3 import PPO
+    from stable_baselines3.common.vec_env import DummyVecEnv
+
+    icl = load_script("icl_gain")
+    make = lambda: gym.make("sb3_memo/DarkKeyToDoorTrial-v0", size=3, horizon=4, trial_steps=12)  # noqa: E731
+    env = DummyVecEnv([make])
+    env.seed(0)
+    model = PPO("MlpPolicy", env, n_steps=16, batch_size=16, seed=0)
+    episodes, totals = icl.evaluate_trials(model, env, 3)
+    assert len(episodes) == len(totals) == 3
+    for returns, total in zip(episodes, totals, strict=True):
+        # Episodes of at most 4 steps in a 12-step trial: at least 3 finish, and their returns are in the total.
+        assert len(returns) >= 3 and all(0.0 <= r <= 2.0 for r in returns)
+        assert sum(returns) <= total <= sum(returns) + 2.0

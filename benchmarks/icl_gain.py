@@ -1,0 +1,119 @@
+"""
+The in-context gain of the final models of a ``sb3-memo compare`` folder, over many more trials than compare's.
+
+``sb3-memo compare`` reports each final model's in-context gain (the mean return of a trial's episodes 2..K minus
+its first episode's) from the evaluation's 20 trials, where one trial more or less moves it by about 0.1. This
+re-evaluates every final model of a trial env over ``--trials`` new trials (another env seed) and gives, per run,
+the gain with a 95 % percentile-bootstrap interval over trials, and the mean return by episode index. Per algo it
+prints the seeds' gains with their interquartile mean. A memoryless policy has no gain in expectation (it cannot
+tell the first episode of a trial from a later one, except by the trial's time feature), so its interval is the
+yardstick for a memory agent's.
+
+    python benchmarks/icl_gain.py runs/compare/<trial env>-<time> --trials 100
+
+A trial's gain uses its first ``--episodes`` episodes (10 by default): the mean return of episodes 2..K minus the
+first's, with ``K`` the number it reached, up to ``--episodes``. A trial with a single episode has no gain and is
+left out.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib.util
+import json
+from pathlib import Path
+
+import numpy as np
+import torch as th
+
+import sb3_memo  # noqa: F401  (registers the sb3_memo/... env ids)
+from sb3_memo.common.callbacks import evaluate_episodes, is_trial_env
+from sb3_memo.common.stats import bootstrap_ci, seed_summary
+from sb3_memo.zoo import register_zoo
+
+
+def trial_gains(episode_returns: list[list[float]], episodes: int = 10) -> np.ndarray:
+    """
+    Each trial's in-context gain: the mean return of its episodes 2..K minus its first, ``K = min(len, episodes)``.
+
+    :param episode_returns: Per trial, its episodes' returns in order.
+    :param episodes: The most episodes of a trial that count.
+    :return: One gain per trial with at least two episodes.
+    """
+    gains = [np.mean(r[1:episodes]) - r[0] for r in episode_returns if len(r) >= 2]
+    return np.array(gains, dtype=float)
+
+
+def by_episode(episode_returns: list[list[float]], episodes: int = 10) -> list[float]:
+    """The mean return by episode index over the trials that reached it, for the first ``episodes`` indices."""
+    reached = [[r[k] for r in episode_returns if len(r) > k] for k in range(episodes)]
+    return [float(np.mean(values)) for values in reached if values]
+
+
+def evaluate_trials(model, env, n_trials: int) -> tuple[list[list[float]], list[float]]:
+    """
+    Run ``n_trials`` trials of ``model`` with deterministic actions, one at a time.
+
+    :param model: The agent.
+    :param env: A one-env VecEnv of the trial env (seeded once by the caller, so each trial is a new task).
+    :param n_trials: Trials to run.
+    :return: Per trial, the returns of its finished episodes in order (``info["inner_episode"]``), and its return
+        (the episode cut off by the trial's end included).
+    """
+    episodes, totals = [], []
+    for _ in range(n_trials):
+        result = evaluate_episodes(model, env, 1, trial=True, metrics=("return",))
+        episodes.append([float(v) for v in result["icl"].get("return", [])])
+        totals.append(result["return_mean"])
+    return episodes, totals
+
+
+def _sibling(name: str):
+    spec = importlib.util.spec_from_file_location(name, Path(__file__).with_name(f"{name}.py"))
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("folder", type=Path, help="the --out folder of a compare on a trial env")
+    parser.add_argument("--algos", nargs="+", default=None, help="algos to evaluate (default: every algo of the folder)")
+    parser.add_argument("--trials", type=int, default=100, help="trials per final model")
+    parser.add_argument("--episodes", type=int, default=10, help="the first episodes of a trial that count")
+    parser.add_argument("--seed", type=int, default=123, help="seed of the evaluation env (compare's is another)")
+    args = parser.parse_args()
+    th.set_num_threads(1)
+    register_zoo()
+    from rl_zoo3 import ALGOS
+
+    make_eval_env = _sibling("eval_modes").make_eval_env  # the run's env, with its frozen VecNormalize statistics
+
+    env_id = json.loads((args.folder / "results.json").read_text())["env"]
+    seeds: dict[str, list[float]] = {}
+    for path in sorted(args.folder.glob("zoo/seed*/*/*/*.zip")):
+        algo = path.parents[1].name
+        if path.stem.startswith(("rl_model_", "best_model")) or (args.algos and algo not in args.algos):
+            continue
+        model = ALGOS[algo].load(path, device="cpu")
+        env = make_eval_env(env_id, path, args.seed)
+        if not is_trial_env(env):
+            raise SystemExit(f"{env_id} does not run trials (no TrialWrapper): it has no in-context gain")
+        returns, totals = evaluate_trials(model, env, args.trials)
+        gains = trial_gains(returns, args.episodes)
+        low, high = bootstrap_ci(gains, statistic=np.mean)
+        seeds.setdefault(algo, []).append(float(gains.mean()))
+        curve = ", ".join(f"{v:.2f}" for v in by_episode(returns, args.episodes))
+        print(
+            f"{algo} {path.parents[2].name}: gain {gains.mean():+.3f} [{low:+.3f}, {high:+.3f}] over {len(gains)} trials, "
+            f"trial return {np.mean(totals):.2f}; by episode {curve}"
+        )
+    for algo, values in seeds.items():
+        summary = seed_summary(values)
+        low, high = summary["iqm_ci"]
+        per_seed = ", ".join(f"{v:+.3f}" for v in values)
+        print(f"{algo}: gains per seed {per_seed}; IQM {summary['iqm']:+.3f} [{low:+.3f}, {high:+.3f}]")
+
+
+if __name__ == "__main__":
+    main()
