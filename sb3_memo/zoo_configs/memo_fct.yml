@@ -107,7 +107,7 @@ sb3_memo/DarkKeyToDoorTrial-v0:
   n_steps: 1024
   batch_size: 1024
   gae_lambda: 0.95
-  gamma: 0.99
+  gamma: 0.995
   n_epochs: 10
   ent_coef: 0.01
   learning_rate: !!float 3e-4

@@ -150,10 +150,12 @@ sb3_memo/TMaze1000-v0:
 # Dark-Key-To-Door in 500-step trials (the paper's key-door task; the paper trains with AMAGO for ~40M steps,
 # l_seg 256 / l_sum 32 at 4 layers). CPU-sized: 1 layer, l_seg 64, l_sum 8 (8x compression, as the paper), the
 # default recipe (train_prefix "window") with rows of up to 1024 steps. Budget 1e6 steps (the issue's target budget).
-# 1 layer since 2026-12-17 (2 before: 5.15 at 1M, one seed). `sb3-memo compare --env sb3_memo/DarkKeyToDoorTrial-v0
-# --algos memo_ppo --seeds 3` (1M, 2026-12-17, 955 s): final trial return 8.4, 7.0, 8.2 (IQM 7.87), no in-context
-# gain; 459-489 s per run. A memoryless PPO scores 6.65, 8.2, 14.5 there. Every run: docs/guide/learning_log.md,
-# "Dark-Key-To-Door".
+# 1 layer since 2026-12-17 (2 before: 5.15 at 1M, one seed). gamma 0.995 (a 200-step horizon, four episodes) since
+# 2026-12-18: `sb3-memo compare --env sb3_memo/DarkKeyToDoorTrial-v0 --algos memo_ppo --seeds 6` (1M, 632-1078 s per
+# run with one other run on the 2 cores): final trial return 8.95, 7.55, 8.3, 7.25, 7.5, 10.75 (IQM 8.08), and
+# in-context gains over 100 new trials per model (benchmarks/icl_gain.py) of 0.47, 0.16, 0.12, 0.18, 0.24, 0.34 (IQM
+# 0.23); at gamma 0.99 in the same code, 3 seeds: 7.45, 6.6, 6.75 and gains 0.17, 0.02, 0.05; a memoryless PPO's
+# gains -0.06 to 0.11 at either gamma. Every run: docs/guide/learning_log.md, "Dark-Key-To-Door".
 sb3_memo/DarkKeyToDoorTrial-v0:
   n_envs: 8
   n_timesteps: !!float 1e6
@@ -161,7 +163,7 @@ sb3_memo/DarkKeyToDoorTrial-v0:
   n_steps: 1024
   batch_size: 1024
   gae_lambda: 0.95
-  gamma: 0.99
+  gamma: 0.995
   n_epochs: 10
   ent_coef: 0.01
   learning_rate: !!float 3e-4

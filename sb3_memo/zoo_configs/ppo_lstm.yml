@@ -108,7 +108,9 @@ sb3_memo/TMaze1000-v0:
 
 # Dark-Key-To-Door in 500-step trials (the paper's key-door task; the paper trains with AMAGO for ~40M steps).
 # Not tuned yet; starting point: the zoo's recurrent recipe with n_steps = batch_size = 1024 >= 2 x 500.
-# Budget 1e6 steps (the issue's target budget). Measured: docs/guide/learning_log.md, "Dark-Key-To-Door".
+# Budget 1e6 steps (the issue's target budget). gamma 0.995 since 2026-12-18, matched to memo_ppo.yml's entry, where it
+# gave MemoPPO a larger in-context gain; RecurrentPPO was measured at 0.99 only (about 6 at 1M, 46 min).
+# Measured: docs/guide/learning_log.md, "Dark-Key-To-Door".
 sb3_memo/DarkKeyToDoorTrial-v0:
   n_envs: 8
   n_timesteps: !!float 1e6
@@ -116,7 +118,7 @@ sb3_memo/DarkKeyToDoorTrial-v0:
   n_steps: 1024
   batch_size: 1024
   gae_lambda: 0.95
-  gamma: 0.99
+  gamma: 0.995
   n_epochs: 10
   ent_coef: 0.01
   learning_rate: !!float 3e-4
