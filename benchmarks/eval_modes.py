@@ -20,7 +20,9 @@ from __future__ import annotations
 import argparse
 import csv
 import json
+from collections.abc import Iterator
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import rl_zoo3.import_envs  # noqa: F401  (registers CartPoleNoVel-v1 and the other NoVel envs)
@@ -58,6 +60,24 @@ def make_eval_env(env_id: str, model_path: Path, seed: int) -> VecEnv:
     return env
 
 
+def final_models(folder: Path, algos: list[str] | None = None) -> Iterator[tuple[str, Path, Any]]:
+    """
+    The final models of a compare folder (not its checkpoints), loaded on the CPU, in the order of their paths.
+
+    :param folder: The ``--out`` folder of a compare.
+    :param algos: The algos to load (``None``: every algo of the folder).
+    :return: ``(algo, path of the model's zip, model)`` per run.
+    """
+    register_zoo()
+    from rl_zoo3 import ALGOS
+
+    for path in sorted(folder.glob("zoo/seed*/*/*/*.zip")):
+        algo = path.parents[1].name
+        if path.stem.startswith(("rl_model_", "best_model")) or (algos and algo not in algos):
+            continue
+        yield algo, path, ALGOS[algo].load(path, device="cpu")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("folder", type=Path, help="the --out folder of a compare")
@@ -67,15 +87,8 @@ def main() -> None:
     parser.add_argument("--seed", type=int, default=123, help="seed of the evaluation env")
     args = parser.parse_args()
     th.set_num_threads(1)
-    register_zoo()
-    from rl_zoo3 import ALGOS
-
     env_id = json.loads((args.folder / "results.json").read_text())["env"]
-    for path in sorted(args.folder.glob("zoo/seed*/*/*/*.zip")):
-        algo = path.parents[1].name
-        if path.stem.startswith(("rl_model_", "best_model")) or (args.algos and algo not in args.algos):
-            continue
-        model = ALGOS[algo].load(path, device="cpu")
+    for algo, path, model in final_models(args.folder, args.algos):
         means = []
         for deterministic in (True, False):
             env = make_eval_env(env_id, path, args.seed)

@@ -29,7 +29,6 @@ import torch as th
 import sb3_memo  # noqa: F401  (registers the sb3_memo/... env ids)
 from sb3_memo.common.callbacks import evaluate_episodes, is_trial_env
 from sb3_memo.common.stats import bootstrap_ci, seed_summary
-from sb3_memo.zoo import register_zoo
 
 
 def trial_gains(episode_returns: list[list[float]], episodes: int = 10) -> np.ndarray:
@@ -84,19 +83,11 @@ def main() -> None:
     parser.add_argument("--seed", type=int, default=123, help="seed of the evaluation env (compare's is another)")
     args = parser.parse_args()
     th.set_num_threads(1)
-    register_zoo()
-    from rl_zoo3 import ALGOS
-
-    make_eval_env = _sibling("eval_modes").make_eval_env  # the run's env, with its frozen VecNormalize statistics
-
+    eval_modes = _sibling("eval_modes")  # its loader of final models, and the run's env with its VecNormalize statistics
     env_id = json.loads((args.folder / "results.json").read_text())["env"]
     seeds: dict[str, list[float]] = {}
-    for path in sorted(args.folder.glob("zoo/seed*/*/*/*.zip")):
-        algo = path.parents[1].name
-        if path.stem.startswith(("rl_model_", "best_model")) or (args.algos and algo not in args.algos):
-            continue
-        model = ALGOS[algo].load(path, device="cpu")
-        env = make_eval_env(env_id, path, args.seed)
+    for algo, path, model in eval_modes.final_models(args.folder, args.algos):
+        env = eval_modes.make_eval_env(env_id, path, args.seed)
         if not is_trial_env(env):
             raise SystemExit(f"{env_id} does not run trials (no TrialWrapper): it has no in-context gain")
         returns, totals = evaluate_trials(model, env, args.trials)
