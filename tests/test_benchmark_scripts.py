@@ -269,7 +269,7 @@ def test_icl_gain_per_trial_and_by_episode():
     assert icl.by_episode(trials, episodes=5) == [1.0, 0.5, 0.5, 5.0]
 
 
-def test_icl_gain_evaluates_one_new_task_per_trial():
+def test_icl_gain_evaluates_each_trials_episodes():
     import gymnasium as gym
     from stable_baselines3 import PPO
     from stable_baselines3.common.vec_env import DummyVecEnv

@@ -99,7 +99,10 @@ sb3_memo/TMaze1000-v0:
   policy_kwargs: "dict(ortho_init=False, activation_fn=nn.ReLU, net_arch=dict(pi=[64], vf=[64]),
                        memory_kwargs=dict(variant='fct', d_model=64, n_layers=1, n_heads=4, d_ff=128, l_seg=64, l_sum=4))"
 
-# As memo_ppo.yml's sb3_memo/DarkKeyToDoorTrial-v0 entry, with variant 'fct'. Not tuned yet.
+# As memo_ppo.yml's sb3_memo/DarkKeyToDoorTrial-v0 entry, with variant 'fct'. Not tuned on its own. `sb3-memo compare
+# --env sb3_memo/DarkKeyToDoorTrial-v0 --algos memo_fct --seeds 3` (1M, 2026-12-18, 737-941 s per run with one other
+# run on the 2 cores): final trial return 7.35, 6.65, 13.65; in-context gains over 100 trials per model
+# (benchmarks/icl_gain.py) 0.48, 0.17, 0.29, against memo_ppo's 0.47, 0.16, 0.12 in the same seeds.
 sb3_memo/DarkKeyToDoorTrial-v0:
   n_envs: 8
   n_timesteps: !!float 1e6
