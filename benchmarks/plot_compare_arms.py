@@ -20,16 +20,17 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 
 
-def main() -> None:
-    parser = argparse.ArgumentParser(description="Plot several sb3-memo compare outputs side by side.")
-    parser.add_argument("arms", nargs="+", help="label=folder with a results.json")
-    parser.add_argument("--out", type=Path, required=True)
-    parser.add_argument("--title", default="")
-    parser.add_argument("--ylabel", default="eval return")
-    parser.add_argument("--columns", type=int, help="panels per row (default: all in one row)")
-    args = parser.parse_args()
-    arms = [a.rsplit("=", 1) for a in args.arms]
-    cols = min(args.columns or len(arms), len(arms))
+def plot_arms(arms: list[tuple[str, Path]], title: str = "", ylabel: str = "eval return", columns: int | None = None):
+    """
+    One panel per arm: its runs' evaluation returns against env-steps, one line per run.
+
+    :param arms: ``(label, folder)`` per arm; the folder holds compare's ``results.json``.
+    :param title: The figure's title.
+    :param ylabel: The y-axis label.
+    :param columns: Panels per row (default: all in one row).
+    :return: The matplotlib figure.
+    """
+    cols = min(columns or len(arms), len(arms))
     rows = -(-len(arms) // cols)
     fig, axes = plt.subplots(rows, cols, figsize=(3.6 * cols, 3.0 * rows), sharey=True, squeeze=False)
     for ax in axes.flat[len(arms) :]:
@@ -45,10 +46,27 @@ def main() -> None:
         ax.set_xlabel("env-steps")
         ax.grid(alpha=0.3)
     for row in axes:
-        row[0].set_ylabel(args.ylabel)
-    axes.flat[len(arms) - 1].legend(fontsize=7)
-    fig.suptitle(args.title, fontsize=10)
+        row[0].set_ylabel(ylabel)
+    # One legend serves all panels only when they plot the same runs; otherwise each panel names its own.
+    used = list(axes.flat[: len(arms)])
+    same_runs = len({tuple(ax.get_legend_handles_labels()[1]) for ax in used}) == 1
+    for ax in used[-1:] if same_runs else used:
+        ax.legend(fontsize=7)
+    fig.suptitle(title, fontsize=10)
     fig.tight_layout()
+    return fig
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description="Plot several sb3-memo compare outputs side by side.")
+    parser.add_argument("arms", nargs="+", help="label=folder with a results.json")
+    parser.add_argument("--out", type=Path, required=True)
+    parser.add_argument("--title", default="")
+    parser.add_argument("--ylabel", default="eval return")
+    parser.add_argument("--columns", type=int, help="panels per row (default: all in one row)")
+    args = parser.parse_args()
+    arms = [(label, Path(folder)) for label, folder in (a.rsplit("=", 1) for a in args.arms)]
+    fig = plot_arms(arms, args.title, args.ylabel, args.columns)
     args.out.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(args.out, dpi=110)
     print(f"wrote {args.out}")

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import csv
+import json
 import importlib.util
 import math
 from pathlib import Path
@@ -285,3 +286,23 @@ def test_icl_gain_evaluates_each_trials_episodes():
         # Episodes of at most 4 steps in a 12-step trial: at least 3 finish, and their returns are in the total.
         assert len(returns) >= 3 and all(0.0 <= r <= 2.0 for r in returns)
         assert sum(returns) <= total <= sum(returns) + 2.0
+
+
+def _results(folder: Path, runs: list[tuple[str, int]]) -> Path:
+    folder.mkdir()
+    evaluations = [{"env_steps": s, "return_mean": float(s)} for s in (10, 20)]
+    records = [{"algo": algo, "seed": seed, "evaluations": evaluations} for algo, seed in runs]
+    (folder / "results.json").write_text(json.dumps({"runs": records}))
+    return folder
+
+
+def test_plot_compare_arms_names_each_panels_runs_when_they_differ(tmp_path):
+    plot_arms = load_script("plot_compare_arms").plot_arms
+    memo = _results(tmp_path / "memo", [("memo_ppo", 0), ("memo_ppo", 1)])
+    both = _results(tmp_path / "both", [("memo_ppo", 0), ("ppo_lstm", 0)])
+    again = _results(tmp_path / "again", [("memo_ppo", 0), ("memo_ppo", 1)])
+    legends = [ax.get_legend() for ax in plot_arms([("a", memo), ("b", both), ("c", again)], columns=2).axes[:3]]
+    assert all(legend is not None for legend in legends)
+    assert [t.get_text() for t in legends[1].get_texts()] == ["memo_ppo seed 0", "ppo_lstm seed 0"]
+    same = plot_arms([("a", memo), ("c", again)]).axes
+    assert same[0].get_legend() is None and same[1].get_legend() is not None

@@ -109,8 +109,10 @@ sb3_memo/TMaze1000-v0:
 # Dark-Key-To-Door in 500-step trials (the paper's key-door task; the paper trains with AMAGO for ~40M steps).
 # Not tuned yet; starting point: the zoo's recurrent recipe with n_steps = batch_size = 1024 >= 2 x 500.
 # Budget 1e6 steps (the issue's target budget). gamma 0.995 since 2026-12-18, matched to memo_ppo.yml's entry, where it
-# gave MemoPPO a larger in-context gain. RecurrentPPO was measured at 0.99 only: 6.25 at 1M with ent_coef 0.03 (one
-# seed, 4806 s with other runs on the 2 cores).
+# gave MemoPPO a larger in-context gain. Measured 2026-12-18 beside memo_ppo's entry, `sb3-memo compare --env
+# sb3_memo/DarkKeyToDoorTrial-v0 --algos memo_ppo ppo_lstm --seeds 1` (one seed, 1M, other runs on the 2 cores): final
+# trial return 5.8 (best 10.8 at 625k), in-context gain 0.06 over 100 trials, 6410 s (memo_ppo: 8.95, 0.47, 1153 s).
+# At gamma 0.99 with ent_coef 0.03: 6.25 (4806 s).
 # Measured: docs/guide/learning_log.md, "Dark-Key-To-Door".
 sb3_memo/DarkKeyToDoorTrial-v0:
   n_envs: 8
