@@ -306,3 +306,26 @@ def test_plot_compare_arms_names_each_panels_runs_when_they_differ(tmp_path):
     assert [t.get_text() for t in legends[1].get_texts()] == ["memo_ppo seed 0", "ppo_lstm seed 0"]
     same = plot_arms([("a", memo), ("c", again)]).axes
     assert same[0].get_legend() is None and same[1].get_legend() is not None
+
+
+def test_scripted_maze_policies_greedy_keeps_a_direction_only_while_it_pays():
+    script = load_script("scripted_maze_policies")
+    rng = np.random.default_rng(0)
+    policy = script.make_policy("greedy:2")
+    state = {"a": 1, "t": 0, "sum": 0.0}
+    # Two steps of progress: the direction is kept at the decision.
+    assert [policy(state, r, rng) for r in (0.0, 0.1)] == [1, 1]
+    assert [policy(state, r, rng) for r in (0.1, 0.1)] == [1, 1]
+    # Two steps summing to no progress: it turns, to another direction than the one that did not pay.
+    policy(state, -0.05, rng)
+    assert policy(state, 0.0, rng) != 1
+    with pytest.raises(Exception, match="greedy:K"):
+        script.make_policy("greedy:0")
+    with pytest.raises(Exception, match="persistent:K"):
+        script.make_policy("sideways")
+
+
+def test_scripted_maze_policies_run_whole_episodes():
+    script = load_script("scripted_maze_policies")
+    success, spl = script.run_policy(script.make_policy("persistent:5"), 3, 0, maze_map="open", horizon=20)
+    assert 0.0 <= spl <= success <= 1.0

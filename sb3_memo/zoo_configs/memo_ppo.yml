@@ -155,7 +155,8 @@ sb3_memo/TMaze1000-v0:
 # run with one other run on the 2 cores): final trial return 8.95, 7.55, 8.3, 7.25, 7.5, 10.75 (IQM 8.08), and
 # in-context gains over 100 new trials per model (benchmarks/icl_gain.py) of 0.47, 0.16, 0.12, 0.18, 0.24, 0.34 (IQM
 # 0.23); at gamma 0.99 in the same code, 3 seeds: 7.45, 6.6, 6.75 and gains 0.17, 0.02, 0.05; a memoryless PPO's
-# gains -0.06 to 0.11 at either gamma. Every run: docs/guide/learning_log.md, "Dark-Key-To-Door".
+# gains -0.06 to 0.11 at either gamma. At 3M (2 seeds, 2260-2528 s per run, 2026-12-24): 11.6 and 9.75, gains 0.44
+# and 0.29. Every run: docs/guide/learning_log.md, "Dark-Key-To-Door".
 sb3_memo/DarkKeyToDoorTrial-v0:
   n_envs: 8
   n_timesteps: !!float 1e6
