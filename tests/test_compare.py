@@ -516,3 +516,45 @@ def test_run_all_works_off_the_main_thread():
     thread.start()
     thread.join()
     assert errors == []
+
+
+# ------------------------------------------------------------------ --env-kwargs
+def test_env_kwargs_reach_the_training_and_eval_envs_and_the_record(conf_dir, tmp_path):
+    out = tmp_path / "out"
+    common = ("--env", "sb3_memo/TMaze50-v0", "--algos", "memo_ppo", "--seeds", "1", "--timesteps", "128")
+    common += ("--n-evals", "1", "--eval-episodes", "2", "--conf-dir", str(conf_dir), "--out", str(out))
+    assert run_compare(*common, "--env-kwargs", "corridor_length:6") == 0
+    results = json.loads((out / "results.json").read_text())
+    assert results["env_kwargs"] == {"corridor_length": "6"}
+    (run,) = results["runs"]
+    # Every training episode is the short corridor's (a corridor of 50 takes at least 51 steps).
+    rows = []
+    for monitor in Path(run["run_dir"]).glob("*.monitor.csv"):
+        rows += list(csv.DictReader(monitor.read_text().splitlines()[1:]))
+    assert rows and all(int(row["l"]) <= 7 for row in rows)
+    args = yaml.load((Path(run["run_dir"]) / "sb3_memo-TMaze50-v0" / "args.yml").read_text(), Loader=yaml.UnsafeLoader)
+    assert dict(dict(args)["env_kwargs"]) == {"corridor_length": 6}  # what rl_zoo3.enjoy makes the env with
+    # The eval envs are the short corridor's too: an evaluation trial is one episode of at most 7 steps.
+    assert all(length <= 7 for length in np.load(Path(run["run_dir"]) / "evaluations.npz")["ep_lengths"].ravel())
+    # Other keywords, or none, are another comparison: --resume keeps nothing.
+    assert compare.finished_runs(out, {**results, "env_kwargs": {}}) == []
+    assert compare.finished_runs(out, {**results, "env_kwargs": {"corridor_length": "8"}}) == []
+    assert len(compare.finished_runs(out, results)) == 1
+
+
+def test_an_older_record_without_env_kwargs_is_resumed_as_none_given(tmp_path):
+    meta = {key: None for key in compare.RESUME_KEYS} | {"algos": ["memo_ppo"], "seeds": 1, "entries": {}}
+    del meta["env_kwargs"]
+    (tmp_path / "results.json").write_text(json.dumps({**meta, "runs": [record("memo_ppo", 0, [0.5])]}))
+    assert len(compare.finished_runs(tmp_path, {**meta, "env_kwargs": {}})) == 1
+    assert compare.finished_runs(tmp_path, {**meta, "env_kwargs": {"corridor_length": "6"}}) == []
+
+
+def test_bad_env_kwargs_are_named_at_planning(conf_dir, tmp_path, capsys):
+    status = run_compare(
+        *("--env", "sb3_memo/TMaze50-v0", "--algos", "memo_ppo", "--timesteps", "128", "--conf-dir", str(conf_dir)),
+        *("--env-kwargs", "no_such_keyword:1", "--out", str(tmp_path / "out")),
+    )
+    assert status == 2
+    err = capsys.readouterr().err
+    assert "with --env-kwargs {'no_such_keyword': 1}" in err and "no_such_keyword" in err

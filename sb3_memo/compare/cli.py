@@ -41,6 +41,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
     :param parser: The subcommand's parser.
     """
+    from rl_zoo3.utils import StoreDict
+
     from sb3_memo.zoo import StoreParams
 
     parser.add_argument("--env", required=True, help="env id, e.g. sb3_memo/TMaze200-v0 or CartPoleNoVel-v1")
@@ -73,6 +75,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument(
         "--params", type=str, nargs="+", action=StoreParams, help="override hyperparameters of every algo (k:v)"
+    )
+    parser.add_argument(
+        "--env-kwargs",
+        type=str,
+        nargs="+",
+        action=StoreDict,
+        help="keyword arguments of gym.make for every run and its eval envs (k:v), as rl_zoo3.train takes them",
     )
     parser.add_argument("--out", default=None, help="output folder (default: runs/compare/<env>-<time>)")
     parser.set_defaults(handler=main)
@@ -144,6 +153,7 @@ def main(args: argparse.Namespace) -> int:
         "seeds": args.seeds,
         "timesteps": specs[0].timesteps,
         "params": {k: repr(v) for k, v in (args.params or {}).items()},
+        "env_kwargs": {k: repr(v) for k, v in (args.env_kwargs or {}).items()},
         "quick": args.quick,
         "n_evals": args.n_evals,
         "eval_episodes": args.eval_episodes,

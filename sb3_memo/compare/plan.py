@@ -77,6 +77,7 @@ class RunSpec:
     out_dir: str
     threads: int
     command: str = ""
+    env_kwargs: dict[str, Any] = field(default_factory=dict)  #: ``gym.make`` keywords of the run's envs
     entry: dict[str, Any] = field(default_factory=dict)
     matched_default: bool = False
     resume: str | None = None
@@ -244,10 +245,12 @@ def plan_runs(args: argparse.Namespace) -> list[RunSpec]:
 
     register_zoo()
     _check_options(args)
+    env_kwargs = dict(getattr(args, "env_kwargs", None) or {})
     try:
-        facts = env_facts(args.env)
+        facts = env_facts(args.env, env_kwargs)
     except Exception as error:
-        raise CompareError(f"cannot make env {args.env!r}: {type(error).__name__}: {error}") from error
+        with_kwargs = f" with --env-kwargs {env_kwargs}" if env_kwargs else ""
+        raise CompareError(f"cannot make env {args.env!r}{with_kwargs}: {type(error).__name__}: {error}") from error
     if args.eval_trial_steps is not None and (args.eval_trial_steps < 1 or not facts.trial):
         raise CompareError(
             f"--eval-trial-steps needs a trial env and a value >= 1 ({args.env!r} is "
@@ -284,6 +287,7 @@ def plan_runs(args: argparse.Namespace) -> list[RunSpec]:
             stream_windows=list(args.stream_window),
             hyperparams=dict(args.params or {}),
             out_dir=str(args.out),
+            env_kwargs=env_kwargs,
             threads=threads,
             command=getattr(args, "command_line", ""),
             entry=entries[algo],

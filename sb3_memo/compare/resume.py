@@ -20,7 +20,29 @@ from sb3_memo.compare.plan import RunSpec
 CHECKPOINT_DIR = "checkpoint"  # the folder, in a run's folder, of its latest checkpoint
 #: What an earlier comparison must share with this one (its ``results.json`` keys) for ``--resume`` to keep its
 #: runs, and its time.
-RESUME_KEYS = ("env", "timesteps", "params", "n_evals", "eval_episodes", "eval_trial_steps", "stream_windows")
+RESUME_KEYS = (
+    "env",
+    "env_kwargs",
+    "timesteps",
+    "params",
+    "n_evals",
+    "eval_episodes",
+    "eval_trial_steps",
+    "stream_windows",
+)
+#: The value of a key that an older ``results.json`` (or another command's record) leaves out.
+RESUME_DEFAULTS: dict[str, Any] = {"env_kwargs": {}}
+
+
+def same_settings(earlier: dict[str, Any], meta: dict[str, Any]) -> bool:
+    """
+    Whether an earlier comparison's record shares every :data:`RESUME_KEYS` setting with this one.
+
+    :param earlier: The earlier ``results.json`` contents.
+    :param meta: This comparison's record.
+    :return: ``True`` when its runs may be kept.
+    """
+    return all(earlier.get(key, RESUME_DEFAULTS.get(key)) == meta.get(key, RESUME_DEFAULTS.get(key)) for key in RESUME_KEYS)
 
 
 def run_fingerprint(spec: RunSpec) -> dict[str, Any]:
@@ -43,6 +65,8 @@ def run_fingerprint(spec: RunSpec) -> dict[str, Any]:
         "hyperparams": {k: repr(v) for k, v in spec.hyperparams.items()},
         "entry": spec.entry,
     }
+    if spec.env_kwargs:  # only when given, so checkpoints written before the option still match
+        fingerprint["env_kwargs"] = {k: repr(v) for k, v in spec.env_kwargs.items()}
     return json.loads(json.dumps(fingerprint, default=str))
 
 
@@ -144,7 +168,7 @@ def _same_comparison(out: Path, meta: dict[str, Any]) -> dict[str, Any] | None:
     if not path.is_file():
         return None
     earlier = json.loads(path.read_text())
-    return None if any(earlier.get(key) != meta.get(key) for key in RESUME_KEYS) else earlier
+    return earlier if same_settings(earlier, meta) else None
 
 
 def finished_in(earlier: dict[str, Any], meta: dict[str, Any]) -> list[dict[str, Any]]:
@@ -156,7 +180,7 @@ def finished_in(earlier: dict[str, Any], meta: dict[str, Any]) -> list[dict[str,
     :param meta: This comparison's metadata.
     :return: The kept run records.
     """
-    if not earlier or any(earlier.get(key) != meta.get(key) for key in RESUME_KEYS):
+    if not earlier or not same_settings(earlier, meta):
         return []
     # An algo whose config entry changed (an edited file, another --conf-dir) is run again, seed by seed.
     entries = json.loads(json.dumps(meta.get("entries", {}), default=str))

@@ -192,7 +192,7 @@ def _zoo_args(spec: RunSpec) -> argparse.Namespace:
         n_timesteps=spec.timesteps,
         conf_file=spec.config,
         hyperparams=spec.hyperparams or None,
-        env_kwargs=None,
+        env_kwargs=spec.env_kwargs or None,
         eval_env_kwargs=None,
         log_folder=str(Path(spec.out_dir) / "zoo" / f"seed{spec.seed}"),
         compare=True,
@@ -268,6 +268,7 @@ def _experiment(spec: RunSpec, checkpoint: Path | None, prior: dict[str, Any] | 
         log_interval=-1,  # the algorithm's default
         verbose=0,
         config=spec.config,
+        env_kwargs=spec.env_kwargs,
         # The zoo's own continue-training path: Algo.load(path, env=...) and the VecNormalize statistics beside it.
         trained_agent=str(checkpoint / "model.zip") if checkpoint is not None else "",
     )
