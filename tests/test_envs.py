@@ -91,6 +91,39 @@ def test_registered_ids_make_the_envs():
         importlib.reload(sb3_memo.envs)
 
 
+@pytest.mark.parametrize(
+    "env_id, kwargs",
+    [
+        ("sb3_memo/DarkKeyToDoorTrial-v0", {"size": 5}),
+        ("sb3_memo/TMaze50Trial-v0", {}),
+        ("sb3_memo/MultiGoalPointMazeTrial-v0", {}),
+    ],
+)
+def test_trial_ids_take_the_wrappers_feature_switches(env_id, kwargs):
+    full = gym.make(env_id, **kwargs)
+    width, n_actions = full.observation_space.shape[0], int(full.action_space.n)
+    bare = gym.make(env_id, prev_action=False, prev_reward=False, episode_start=False, **kwargs)
+    assert bare.observation_space.shape == (width - n_actions - 2,)
+    no_reward = gym.make(env_id, prev_reward=False, **kwargs)
+    assert no_reward.observation_space.shape == (width - 1,)
+    # The same seeded steps give the same observations, less the reward feature (after the inner observation and
+    # the one-hot action).
+    layer = full
+    while not isinstance(layer, TrialWrapper):
+        layer = layer.env
+    reward_index = gym.spaces.flatdim(layer.env.observation_space) + n_actions
+    full.action_space.seed(0)
+    obs_full, _ = full.reset(seed=3)
+    obs_bare, _ = no_reward.reset(seed=3)
+    for _ in range(5):
+        np.testing.assert_array_equal(np.delete(obs_full, reward_index), obs_bare)
+        action = full.action_space.sample()
+        obs_full, reward, *_ = full.step(action)
+        obs_bare, reward_bare, *_ = no_reward.step(action)
+        assert reward == reward_bare
+    np.testing.assert_array_equal(np.delete(obs_full, reward_index), obs_bare)
+
+
 def test_tmaze_trial_holds_episodes_with_their_own_clues():
     def oracle_trial(env, seed):
         # Remember the newest clue (shown only at each episode's first step) and answer it at every step.

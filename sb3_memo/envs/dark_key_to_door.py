@@ -155,6 +155,9 @@ def make_dark_key_to_door_trial(
     trial_episodes: int | None = None,
     time_feature: bool = True,
     flatten: bool = True,
+    prev_action: bool = True,
+    prev_reward: bool = True,
+    episode_start: bool = True,
     **env_kwargs: Any,
 ) -> gym.Env:
     """
@@ -167,6 +170,10 @@ def make_dark_key_to_door_trial(
     :param trial_episodes: trial length in episodes instead of steps
     :param time_feature: append ``t/T``; the trial end is then reported as ``terminated``
     :param flatten: return one flat ``Box`` instead of a ``Dict``
+    :param prev_action: add the previous-action feature to every observation
+    :param prev_reward: add the previous-reward feature (``False``: the policy sees no reward, only its critic learns
+        from it)
+    :param episode_start: add the inner-episode-start flag
     :param env_kwargs: forwarded to :class:`DarkKeyToDoor` (``size``, ``horizon``, ``render_mode``, ...)
     :return: the wrapped env
     """
@@ -181,5 +188,8 @@ def make_dark_key_to_door_trial(
         trial_episodes=trial_episodes,
         time_feature=time_feature,
         flatten=flatten,
+        prev_action=prev_action,
+        prev_reward=prev_reward,
+        episode_start=episode_start,
         reward_bounds=(0.0, 1.0),
     )

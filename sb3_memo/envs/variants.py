@@ -40,6 +40,9 @@ def make_multi_goal_point_maze_trial(
     trial_episodes: int | None = None,
     time_feature: bool = True,
     flatten: bool = True,
+    prev_action: bool = True,
+    prev_reward: bool = True,
+    episode_start: bool = True,
     **env_kwargs: Any,
 ) -> gym.Env:
     """
@@ -49,6 +52,10 @@ def make_multi_goal_point_maze_trial(
     :param trial_episodes: trial length in episodes instead of steps
     :param time_feature: append ``t/T``; the trial end is then reported as ``terminated``
     :param flatten: return one flat ``Box`` instead of a ``Dict``
+    :param prev_action: add the previous-action feature to every observation
+    :param prev_reward: add the previous-reward feature (``False``: the policy sees no reward, only its critic learns
+        from it)
+    :param episode_start: add the inner-episode-start flag
     :param env_kwargs: forwarded to ``MultiGoalPointMaze`` (``maze_map``, ``n_objects``, ``horizon``, ...)
     :return: the wrapped env
     """
@@ -63,6 +70,9 @@ def make_multi_goal_point_maze_trial(
         trial_episodes=trial_episodes,
         time_feature=time_feature,
         flatten=flatten,
+        prev_action=prev_action,
+        prev_reward=prev_reward,
+        episode_start=episode_start,
     )
 
 
@@ -70,6 +80,9 @@ def make_tmaze_trial(
     corridor_length: int = 50,
     trial_steps: int | None = None,
     trial_episodes: int | None = None,
+    prev_action: bool = True,
+    prev_reward: bool = True,
+    episode_start: bool = True,
     **env_kwargs: Any,
 ) -> gym.Env:
     """
@@ -80,6 +93,10 @@ def make_tmaze_trial(
     :param trial_steps: trial length in steps; :data:`TMAZE_TRIAL_EPISODES` episodes when neither this nor
         ``trial_episodes`` is given
     :param trial_episodes: trial length in episodes instead of steps
+    :param prev_action: add the previous-action feature to every observation
+    :param prev_reward: add the previous-reward feature (``False``: the policy sees no reward, only its critic learns
+        from it)
+    :param episode_start: add the inner-episode-start flag
     :param env_kwargs: forwarded to ``TMaze`` (``mode``, ``render_mode``)
     :return: the wrapped env
     """
@@ -89,7 +106,16 @@ def make_tmaze_trial(
     maze = TMaze(corridor_length=corridor_length, **env_kwargs)
     if trial_steps is None and trial_episodes is None:
         trial_steps = TMAZE_TRIAL_EPISODES * maze.episode_length
-    return TrialWrapper(maze, trial_steps=trial_steps, trial_episodes=trial_episodes, flatten=True, reward_bounds=(-1.0, 1.0))
+    return TrialWrapper(
+        maze,
+        trial_steps=trial_steps,
+        trial_episodes=trial_episodes,
+        flatten=True,
+        prev_action=prev_action,
+        prev_reward=prev_reward,
+        episode_start=episode_start,
+        reward_bounds=(-1.0, 1.0),
+    )
 
 
 for _env_id, (_entry_point, _kwargs) in VARIANT_IDS.items():
