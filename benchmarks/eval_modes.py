@@ -50,9 +50,28 @@ def last_monitor_returns(run_dir: Path, n: int) -> np.ndarray:
     return load_results(str(run_dir))["r"].to_numpy()[-n:]
 
 
+def run_env_kwargs(model_path: Path) -> dict[str, Any]:
+    """
+    The ``gym.make`` keywords a run's envs were made with, as ``rl_zoo3.enjoy`` reads them: ``--env-kwargs`` from the
+    run's ``args.yml``, else an ``env_kwargs`` key of its ``config.yml`` (``--params env_kwargs:...``), else none.
+    """
+    import yaml
+
+    folder = model_path.with_suffix("")
+    for name in ("args.yml", "config.yml"):
+        if (folder / name).is_file():
+            saved = yaml.load((folder / name).read_text(), Loader=yaml.UnsafeLoader)
+            value = dict(saved or {}).get("env_kwargs")  # rl-zoo3 saves both as an OrderedDict
+            if isinstance(value, str):
+                value = eval(value)  # the zoo's own reading of a string hyperparameter
+            if value:
+                return dict(value)
+    return {}
+
+
 def make_eval_env(env_id: str, model_path: Path, seed: int) -> VecEnv:
-    """One env as the run saw it: with its frozen ``VecNormalize`` statistics where it kept them."""
-    env = make_vec_env(env_id, n_envs=1, seed=seed)
+    """One env as the run saw it: its ``env_kwargs`` (:func:`run_env_kwargs`) and frozen ``VecNormalize`` statistics."""
+    env = make_vec_env(env_id, n_envs=1, seed=seed, env_kwargs=run_env_kwargs(model_path))
     stats = model_path.with_suffix("") / "vecnormalize.pkl"
     if stats.is_file():
         env = VecNormalize.load(str(stats), env)

@@ -13,7 +13,7 @@ yardstick for a memory agent's.
 
 A trial's gain uses its first ``--episodes`` episodes (10 by default): the mean return of episodes 2..K minus the
 first's, with ``K`` the number it reached, up to ``--episodes``. A trial with a single episode has no gain and is
-left out.
+left out. ``--metric success`` (or ``spl``) takes the gain of that per-episode value instead of the return.
 """
 
 from __future__ import annotations
@@ -49,20 +49,21 @@ def by_episode(episode_returns: list[list[float]], episodes: int = 10) -> list[f
     return [float(np.mean(values)) for values in reached if values]
 
 
-def evaluate_trials(model, env, n_trials: int) -> tuple[list[list[float]], list[float]]:
+def evaluate_trials(model, env, n_trials: int, metric: str = "return") -> tuple[list[list[float]], list[float]]:
     """
     Run ``n_trials`` trials of ``model`` with deterministic actions, one at a time.
 
     :param model: The agent.
     :param env: A one-env VecEnv of the trial env (seeded once by the caller, so each trial is a new task).
     :param n_trials: Trials to run.
-    :return: Per trial, the returns of its finished episodes in order (``info["inner_episode"]``), and its return
-        (the episode cut off by the trial's end included).
+    :param metric: The key of ``info["inner_episode"]`` to read per episode: ``return``, or e.g. ``success``.
+    :return: Per trial, the ``metric`` of its finished episodes in order (``info["inner_episode"]``), and its
+        return (the episode cut off by the trial's end included).
     """
     episodes, totals = [], []
     for _ in range(n_trials):
-        result = evaluate_episodes(model, env, 1, trial=True, metrics=("return",))
-        episodes.append([float(v) for v in result["icl"].get("return", [])])
+        result = evaluate_episodes(model, env, 1, trial=True, metrics=(metric,))
+        episodes.append([float(v) for v in result["icl"].get(metric, [])])
         totals.append(result["return_mean"])
     return episodes, totals
 
@@ -81,6 +82,9 @@ def main() -> None:
     parser.add_argument("--trials", type=int, default=100, help="trials per final model")
     parser.add_argument("--episodes", type=int, default=10, help="the first episodes of a trial that count")
     parser.add_argument("--seed", type=int, default=123, help="seed of the evaluation env (compare's is another)")
+    parser.add_argument(
+        "--metric", default="return", help="the per-episode value the gain is of: return (default), success or spl"
+    )
     args = parser.parse_args()
     th.set_num_threads(1)
     eval_modes = _sibling("eval_modes")  # its loader of final models, and the run's env with its VecNormalize statistics
@@ -90,14 +94,14 @@ def main() -> None:
         env = eval_modes.make_eval_env(env_id, path, args.seed)
         if not is_trial_env(env):
             raise SystemExit(f"{env_id} does not run trials (no TrialWrapper): it has no in-context gain")
-        returns, totals = evaluate_trials(model, env, args.trials)
+        returns, totals = evaluate_trials(model, env, args.trials, args.metric)
         gains = trial_gains(returns, args.episodes)
         low, high = bootstrap_ci(gains, statistic=np.mean)
         seeds.setdefault(algo, []).append(float(gains.mean()))
         curve = ", ".join(f"{v:.2f}" for v in by_episode(returns, args.episodes))
         print(
-            f"{algo} {path.parents[2].name}: gain {gains.mean():+.3f} [{low:+.3f}, {high:+.3f}] over {len(gains)} trials, "
-            f"trial return {np.mean(totals):.2f}; by episode {curve}"
+            f"{algo} {path.parents[2].name}: {args.metric} gain {gains.mean():+.3f} [{low:+.3f}, {high:+.3f}] over "
+            f"{len(gains)} trials, trial return {np.mean(totals):.2f}; by episode {curve}"
         )
     for algo, values in seeds.items():
         summary = seed_summary(values)

@@ -229,6 +229,32 @@ def test_eval_modes_reads_the_last_training_episodes_and_the_runs_normalisation(
     assert not isinstance(eval_modes.make_eval_env("CartPole-v1", tmp_path / "other.zip", seed=1), VecNormalize)
 
 
+def test_eval_env_is_made_with_the_runs_env_kwargs(tmp_path):
+    from collections import OrderedDict
+
+    import yaml
+
+    eval_modes = load_script("eval_modes")
+
+    def corridor(model_path: Path) -> int:
+        return eval_modes.make_eval_env("sb3_memo/TMaze-v0", model_path, seed=0).envs[0].unwrapped.corridor_length
+
+    # As rl-zoo3 saves them: --env-kwargs in args.yml, an entry's env_kwargs key in config.yml.
+    for name, kwargs, expected in (("args.yml", {"corridor_length": 7}, 7), ("config.yml", "dict(corridor_length=9)", 9)):
+        run = tmp_path / name / "sb3_memo-TMaze-v0"
+        run.mkdir(parents=True)
+        (run / name).write_text(yaml.dump(OrderedDict([("env_kwargs", kwargs), ("seed", 0)])))
+        assert eval_modes.run_env_kwargs(run.with_suffix(".zip")) == {"corridor_length": expected}
+        assert corridor(run.with_suffix(".zip")) == expected
+    # args.yml's None (no --env-kwargs) falls through to config.yml, and a run with neither gets the defaults.
+    run = tmp_path / "both" / "sb3_memo-TMaze-v0"
+    run.mkdir(parents=True)
+    (run / "args.yml").write_text(yaml.dump(OrderedDict([("env_kwargs", None)])))
+    (run / "config.yml").write_text(yaml.dump(OrderedDict([("env_kwargs", {"corridor_length": 4})])))
+    assert corridor(run.with_suffix(".zip")) == 4
+    assert eval_modes.run_env_kwargs(tmp_path / "none" / "x.zip") == {}
+
+
 def _write_monitor(path: Path, episodes: list[tuple[float, int]]) -> None:
     with path.open("w") as f:
         f.write('#{"t_start": 0.0, "env_id": "CartPole-v1"}\nr,l,t\n')
@@ -286,6 +312,15 @@ def test_icl_gain_evaluates_each_trials_episodes():
         # Episodes of at most 4 steps in a 12-step trial: at least 3 finish, and their returns are in the total.
         assert len(returns) >= 3 and all(0.0 <= r <= 2.0 for r in returns)
         assert sum(returns) <= total <= sum(returns) + 2.0
+    # The gain of another per-episode value: success, 1.0 exactly where the episode earned the key's and the door's 1.
+    env.seed(0)
+    successes, _ = icl.evaluate_trials(model, env, 3, metric="success")
+    env.seed(0)
+    again, _ = icl.evaluate_trials(model, env, 3)
+    assert [len(t) for t in successes] == [len(t) for t in again]
+    for trial_successes, trial_returns in zip(successes, again, strict=True):
+        assert set(trial_successes) <= {0.0, 1.0}
+        assert trial_successes == [float(r == 2.0) for r in trial_returns]
 
 
 def _results(folder: Path, runs: list[tuple[str, int]]) -> Path:
