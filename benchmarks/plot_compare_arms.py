@@ -5,7 +5,7 @@ One figure of several ``sb3-memo compare`` outputs: each folder an arm (a recipe
         "old recipe=runs/tmaze200_base" "update=runs/tmaze200_update"
 
 Each argument is ``label=folder``; the folder holds compare's ``results.json``. The figure has one panel per arm
-(eval return against env-steps, one line per seed and algo).
+(eval return against env-steps, one line per seed and algo); ``--metric success`` (or ``spl``) plots that instead.
 """
 
 from __future__ import annotations
@@ -20,14 +20,21 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 
 
-def plot_arms(arms: list[tuple[str, Path]], title: str = "", ylabel: str = "eval return", columns: int | None = None):
+def plot_arms(
+    arms: list[tuple[str, Path]],
+    title: str = "",
+    ylabel: str = "eval return",
+    columns: int | None = None,
+    metric: str = "return_mean",
+):
     """
-    One panel per arm: its runs' evaluation returns against env-steps, one line per run.
+    One panel per arm: its runs' evaluations (``metric``) against env-steps, one line per run.
 
     :param arms: ``(label, folder)`` per arm; the folder holds compare's ``results.json``.
     :param title: The figure's title.
     :param ylabel: The y-axis label.
     :param columns: Panels per row (default: all in one row).
+    :param metric: The key of compare's evaluation records to plot: ``return_mean``, or ``success`` or ``spl``.
     :return: The matplotlib figure.
     """
     cols = min(columns or len(arms), len(arms))
@@ -41,7 +48,8 @@ def plot_arms(arms: list[tuple[str, Path]], title: str = "", ylabel: str = "eval
             evals = run.get("evaluations") or []
             if evals:
                 steps = [e["env_steps"] for e in evals]
-                ax.plot(steps, [e["return_mean"] for e in evals], marker=".", label=f"{run['algo']} seed {run['seed']}")
+                values = [e[metric] for e in evals]
+                ax.plot(steps, values, marker=".", label=f"{run['algo']} seed {run['seed']}")
         ax.set_title(label, fontsize=9)
         ax.set_xlabel("env-steps")
         ax.grid(alpha=0.3)
@@ -64,9 +72,10 @@ def main() -> None:
     parser.add_argument("--title", default="")
     parser.add_argument("--ylabel", default="eval return")
     parser.add_argument("--columns", type=int, help="panels per row (default: all in one row)")
+    parser.add_argument("--metric", default="return_mean", help="evaluation key to plot: return_mean, success or spl")
     args = parser.parse_args()
     arms = [(label, Path(folder)) for label, folder in (a.rsplit("=", 1) for a in args.arms)]
-    fig = plot_arms(arms, args.title, args.ylabel, args.columns)
+    fig = plot_arms(arms, args.title, args.ylabel, args.columns, args.metric)
     args.out.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(args.out, dpi=110)
     print(f"wrote {args.out}")

@@ -325,7 +325,7 @@ def test_icl_gain_evaluates_each_trials_episodes():
 
 def _results(folder: Path, runs: list[tuple[str, int]]) -> Path:
     folder.mkdir()
-    evaluations = [{"env_steps": s, "return_mean": float(s)} for s in (10, 20)]
+    evaluations = [{"env_steps": s, "return_mean": float(s), "success": s / 100} for s in (10, 20)]
     records = [{"algo": algo, "seed": seed, "evaluations": evaluations} for algo, seed in runs]
     (folder / "results.json").write_text(json.dumps({"runs": records}))
     return folder
@@ -341,6 +341,8 @@ def test_plot_compare_arms_names_each_panels_runs_when_they_differ(tmp_path):
     assert [t.get_text() for t in legends[1].get_texts()] == ["memo_ppo seed 0", "ppo_lstm seed 0"]
     same = plot_arms([("a", memo), ("c", again)]).axes
     assert same[0].get_legend() is None and same[1].get_legend() is not None
+    assert list(same[0].get_lines()[0].get_ydata()) == [10.0, 20.0]
+    assert list(plot_arms([("a", memo)], metric="success").axes[0].get_lines()[0].get_ydata()) == [0.1, 0.2]
 
 
 def test_scripted_maze_policies_greedy_keeps_a_direction_only_while_it_pays():
