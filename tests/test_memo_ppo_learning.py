@@ -49,6 +49,9 @@ class CueRecall(gym.Env):
 
 
 SEEDS = (0, 1, 2)
+# At 9k env-steps the `state` recipe learned the recall in 3 or 4 of 6 seeds on one CPU (its float rounding decides
+# which); at 15k in 6 of 6 there, at one and at two torch threads.
+RECALL_STEPS = 15_000
 RECALL = dict(n_steps=56, batch_size=112, n_epochs=8, learning_rate=1e-3, ent_coef=0.01, seed=0)
 
 
@@ -62,7 +65,7 @@ def test_memo_ppo_solves_cue_recall_where_memoryless_ppo_cannot(train_prefix):
     """A majority of 3 seeds learns the recall (a seed's float rounding, and so its run, differs between CPUs)."""
     memory = dict(d_model=32, n_layers=1, n_heads=2, d_ff=64, l_seg=8, l_sum=2)  # delay 12 > l_seg: needs a summary
     memoryless = PPO("MlpPolicy", make_vec_env(CueRecall, n_envs=8, seed=0), policy_kwargs=dict(net_arch=[32]), **RECALL)
-    memoryless.learn(9_000)
+    memoryless.learn(RECALL_STEPS)
     assert score(memoryless) < 0.62  # chance is 0.5 (std of the 200-episode mean: 0.035)
     scores: list[float] = []
     for seed in SEEDS:
@@ -73,7 +76,7 @@ def test_memo_ppo_solves_cue_recall_where_memoryless_ppo_cannot(train_prefix):
             policy_kwargs=dict(memory_kwargs=memory, net_arch=[32]),
             **{**RECALL, "seed": seed},
         )
-        memo.learn(9_000)
+        memo.learn(RECALL_STEPS)
         scores.append(score(memo))
         if sum(s > 0.9 for s in scores) >= 2 or sum(s <= 0.9 for s in scores) >= 2:
             break  # the majority is decided
