@@ -176,7 +176,9 @@ sb3_memo/DarkKeyToDoorTrial-v0:
 # l_sum 16 (8x compression), rows of up to 2048 steps, the default recipe. `sb3-memo compare --algos memo_ppo ppo
 # --seeds 1 --conf-dir benchmarks/memoryless_baseline` (2M, 2026-12-16): final trial return 11.6 (best 16.0 at 1M),
 # success 0.31, SPL 0.25 per episode; memoryless PPO 9.7, 0.31, 0.26. No in-context gain yet (success by episode
-# 0.30, 0.25, 0.40, 0.35). 4104 s (513 env-steps/s, with 1-3 other runs on the 2 cores).
+# 0.30, 0.25, 0.40, 0.35). 4104 s (513 env-steps/s, with 1-3 other runs on the 2 cores). Without the shaping
+# (--env-kwargs geodesic_shaping:0.0) or the reward in the token (prev_reward:False), 2026-12-25: no gain either,
+# success 0.24-0.30 against the memoryless PPO's 0.29-0.46 (docs/guide/learning_log.md, MultiGoalPointMaze trial).
 sb3_memo/MultiGoalPointMazeTrial-v0:
   normalize: True
   n_envs: 4
