@@ -14,6 +14,14 @@ yardstick for a memory agent's.
 A trial's gain uses its first ``--episodes`` episodes (10 by default): the mean return of episodes 2..K minus the
 first's, with ``K`` the number it reached, up to ``--episodes``. A trial with a single episode has no gain and is
 left out. ``--metric success`` (or ``spl``) takes the gain of that per-episode value instead of the return.
+
+Where trials finish different numbers of episodes, a late episode index is finished only by the trials whose
+earlier episodes were short (often: succeeded), so the mean by episode index rises past the indices every trial
+finished, even for a memoryless policy. The gain above takes each trial's own later episodes, which keeps most of
+that selection out, but not all of it: the episode that the trial's end cuts off, not counted, is more often a
+long, failed one. ``--balanced`` counts exactly the first ``N`` episodes of every trial, ``N`` the fewest that any
+trial finished (or ``--balanced N``: then the trials that finished fewer are left out, and counted), so every
+episode index is a mean over the same trials; this is the gain ``sb3-memo compare`` reports.
 """
 
 from __future__ import annotations
@@ -41,6 +49,34 @@ def trial_gains(episode_returns: list[list[float]], episodes: int = 10) -> np.nd
     """
     gains = [np.mean(r[1:episodes]) - r[0] for r in episode_returns if len(r) >= 2]
     return np.array(gains, dtype=float)
+
+
+def balanced_gains(episode_returns: list[list[float]], episodes: int | None = None) -> tuple[np.ndarray, int, int]:
+    """
+    Each trial's gain over the same episode indices for every trial: the mean of episodes ``2..N`` minus the first.
+
+    :param episode_returns: Per trial, its episodes' returns (or another per-episode value) in order.
+    :param episodes: ``N``; the trials that finished fewer are left out. ``None``: the fewest any trial finished.
+    :return: The gains of the trials kept, ``N``, and how many trials were left out.
+    """
+    if not episode_returns:
+        raise ValueError("no trials to take a gain over")
+    n = min(len(r) for r in episode_returns) if episodes is None else int(episodes)
+    if n < 2:
+        what = "some trial finished" if episodes is None else "N is"
+        raise ValueError(
+            f"a balanced gain needs two episodes in every trial counted, but {what} {n}: pass --balanced N with "
+            "N >= 2 (trials that finished fewer than N episodes are then left out)"
+        )
+    kept = [r[:n] for r in episode_returns if len(r) >= n]
+    gains = np.array([np.mean(r[1:]) - r[0] for r in kept], dtype=float)
+    return gains, n, len(episode_returns) - len(kept)
+
+
+def reached(episode_returns: list[list[float]], episodes: int = 10) -> list[int]:
+    """How many trials finished each of the first ``episodes`` episode indices."""
+    counts = [sum(len(r) > k for r in episode_returns) for k in range(episodes)]
+    return [c for c in counts if c]
 
 
 def by_episode(episode_returns: list[list[float]], episodes: int = 10) -> list[float]:
@@ -85,6 +121,16 @@ def main() -> None:
     parser.add_argument(
         "--metric", default="return", help="the per-episode value the gain is of: return (default), success or spl"
     )
+    parser.add_argument(
+        "--balanced",
+        nargs="?",
+        type=int,
+        const=0,
+        default=None,
+        metavar="N",
+        help="the gain over the same first N episodes of every trial (no N: the fewest any trial finished); "
+        "trials that finished fewer are left out",
+    )
     args = parser.parse_args()
     th.set_num_threads(1)
     eval_modes = _sibling("eval_modes")  # its loader of final models, and the run's env with its VecNormalize statistics
@@ -95,13 +141,19 @@ def main() -> None:
         if not is_trial_env(env):
             raise SystemExit(f"{env_id} does not run trials (no TrialWrapper): it has no in-context gain")
         returns, totals = evaluate_trials(model, env, args.trials, args.metric)
-        gains = trial_gains(returns, args.episodes)
+        if args.balanced is None:
+            gains, which = trial_gains(returns, args.episodes), f"over {args.episodes} episodes at most"
+        else:
+            gains, n, left_out = balanced_gains(returns, args.balanced or None)
+            which = f"balanced over episodes 1-{n}, {left_out} trials left out"
         low, high = bootstrap_ci(gains, statistic=np.mean)
         seeds.setdefault(algo, []).append(float(gains.mean()))
-        curve = ", ".join(f"{v:.2f}" for v in by_episode(returns, args.episodes))
+        curve = ", ".join(
+            f"{v:.2f} ({n})" for v, n in zip(by_episode(returns, args.episodes), reached(returns, args.episodes), strict=True)
+        )
         print(
             f"{algo} {path.parents[2].name}: {args.metric} gain {gains.mean():+.3f} [{low:+.3f}, {high:+.3f}] over "
-            f"{len(gains)} trials, trial return {np.mean(totals):.2f}; by episode {curve}"
+            f"{len(gains)} trials ({which}), trial return {np.mean(totals):.2f}; by episode (trials reaching it) {curve}"
         )
     for algo, values in seeds.items():
         summary = seed_summary(values)

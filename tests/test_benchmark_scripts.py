@@ -294,6 +294,49 @@ def test_icl_gain_per_trial_and_by_episode():
     np.testing.assert_allclose(icl.trial_gains(trials, episodes=3), [1.0, -2.0])
     np.testing.assert_allclose(icl.trial_gains(trials, episodes=4), [1.0, 5.0 / 3 - 2.0])
     assert icl.by_episode(trials, episodes=5) == [1.0, 0.5, 0.5, 5.0]
+    assert icl.reached(trials, episodes=5) == [3, 2, 2, 1]
+
+
+def test_icl_gain_balanced_counts_the_same_episodes_of_every_trial():
+    icl = load_script("icl_gain")
+    trials = [[0.0, 1.0, 1.0], [1.0, 0.0], [2.0, 0.0, 0.0, 5.0]]
+    # N = 2, the fewest any trial finished: every trial counts episodes 1-2 only.
+    gains, n, left_out = icl.balanced_gains(trials)
+    assert (n, left_out) == (2, 0)
+    np.testing.assert_allclose(gains, [1.0, -1.0, -2.0])
+    # N = 3: the two-episode trial is left out, the fourth episode of the last one is not counted.
+    gains, n, left_out = icl.balanced_gains(trials, episodes=3)
+    assert (n, left_out) == (3, 1)
+    np.testing.assert_allclose(gains, [1.0, -2.0])
+    # A trial of one episode has no balanced gain unless N leaves it out; the error names the fix.
+    with pytest.raises(ValueError, match="--balanced N"):
+        icl.balanced_gains([[1.0], [0.0, 1.0]])
+    np.testing.assert_allclose(icl.balanced_gains([[1.0], [0.0, 1.0]], episodes=2)[0], [1.0])
+    with pytest.raises(ValueError, match="--balanced N"):
+        icl.balanced_gains(trials, episodes=1)
+
+
+def test_icl_gain_balanced_removes_the_selection_of_a_memoryless_policy():
+    icl = load_script("icl_gain")
+    rng = np.random.default_rng(0)
+    # A memoryless policy in a trial of 6 steps: each episode succeeds (return 1, 1 step) or fails (return 0, 3
+    # steps) with the same chance, whatever came before. Trials whose episodes succeed finish more episodes.
+    trials = []
+    for _ in range(4000):
+        returns, t = [], 0
+        while True:
+            success = rng.random() < 0.5
+            t += 1 if success else 3
+            if t > 6:
+                break
+            returns.append(float(success))
+        trials.append(returns)
+    # By episode index the selection shows (the true rate is 0.5 at every index); the balanced gain, over the 2
+    # episodes every trial finished, does not read it as a gain.
+    assert icl.by_episode(trials)[3] > 0.7
+    gains, n, left_out = icl.balanced_gains(trials)
+    assert (n, left_out) == (2, 0)
+    assert abs(gains.mean()) < 3 * gains.std() / np.sqrt(len(gains))
 
 
 def test_icl_gain_evaluates_each_trials_episodes():

@@ -467,14 +467,38 @@ def test_icl_curves_keep_the_episode_indices_most_trials_reached():
 def test_in_context_gain_is_the_later_episodes_against_the_first():
     from sb3_memo.compare import in_context_gain
 
-    # Episodes 2-4 (reached by at least half of the 20 trials) against episode 1; index 5 (1 trial) is left out.
-    curve = {"n_trials": [20, 20, 12, 10, 1], "return": [0.4, 0.5, 0.6, 1.0, 2.0], "success": [0.2, 0.2, 0.2, 0.2, 1.0]}
-    assert in_context_gain(curve) == pytest.approx(0.7 - 0.4)
+    # Episodes 2-3 (finished by every one of the 20 trials) against episode 1; indices 4-6 (fewer trials) are left out.
+    curve = {
+        "n_trials": [20, 20, 20, 12, 10, 1],
+        "return": [0.4, 0.5, 0.7, 0.6, 1.0, 2.0],
+        "success": [0.2, 0.2, 0.2, 0.2, 0.2, 1.0],
+    }
+    assert in_context_gain(curve) == pytest.approx(0.6 - 0.4)
     assert in_context_gain(curve, "success") == pytest.approx(0.0)
     assert in_context_gain({"n_trials": [20, 20], "return": [0.9, 0.3]}) == pytest.approx(-0.6)  # a loss is kept
     assert in_context_gain(curve, "spl") is None  # not reported
-    assert in_context_gain({"n_trials": [20, 3], "return": [0.4, 1.0]}) is None  # one common episode: no gain
+    assert in_context_gain({"n_trials": [20, 19], "return": [0.4, 1.0]}) is None  # one common episode: no gain
     assert in_context_gain(None) is None
+
+
+def test_in_context_gain_of_a_memoryless_policy_is_zero_where_episodes_end_early_on_success():
+    """Later indices are finished only by trials whose episodes succeeded early: the gain must not read that as learning."""
+    from sb3_memo.compare import icl_curve, in_context_gain
+
+    rng = np.random.default_rng(0)
+    trials = []
+    for _ in range(20_000):  # success: 1 step, failure: 4 steps, whatever came before; trials of 10 steps
+        episodes, t = [], 0
+        while True:
+            success = bool(rng.random() < 0.3)
+            t += 1 if success else 4
+            if t > 10:
+                break
+            episodes.append({"return": float(success)})
+        trials.append(episodes)
+    curve = icl_curve(trials, ("return",))
+    assert curve["return"][3] > 0.45  # the fourth episode's mean is the selected trials' (true rate 0.3)
+    assert in_context_gain(curve) == pytest.approx(0.0, abs=0.015)  # 3 standard errors
 
 
 def test_summary_reports_the_final_models_in_context_gain_per_seed():

@@ -142,13 +142,32 @@ def common_episodes(curve: dict[str, Any]) -> dict[str, Any]:
     return {k: (v[:keep] if isinstance(v, list) else v) for k, v in curve.items()}
 
 
+def balanced_episodes(curve: dict[str, Any]) -> dict[str, Any]:
+    """
+    ``curve`` cut to the episode indices that every trial of it finished.
+
+    Each index is then a mean over the same trials. A later index is finished only by the trials whose earlier
+    episodes were short (often: succeeded), so averaging it over those alone reads that selection as an
+    in-context gain, even for a memoryless policy.
+
+    :param curve: An in-context-learning curve (:func:`icl_curve`).
+    :return: The cut curve (``curve`` itself when it has no ``n_trials``).
+    """
+    counts = curve.get("n_trials")
+    if not counts:
+        return curve
+    keep = sum(1 for n in counts if n == counts[0])
+    return {k: (v[:keep] if isinstance(v, list) else v) for k, v in curve.items()}
+
+
 def in_context_gain(curve: dict[str, Any] | None, metric: str = "return") -> float | None:
     """
     How much the later episodes of a trial beat its first: the mean of ``metric`` over episode indices ``2..K``
-    minus its value at the first episode, where ``K`` is the last index that at least half of the trials reached
-    (:func:`common_episodes`).
+    minus its value at the first episode, where ``K`` is the last index that every trial finished
+    (:func:`balanced_episodes`), so that each index is averaged over the same trials.
 
-    A memoryless policy has no gain in expectation; a policy that learns in context has a positive one.
+    A memoryless policy has no gain in expectation (where a trial's episodes are alike); a policy that learns in
+    context has a positive one.
 
     :param curve: An in-context-learning curve (:func:`icl_curve`), or ``None``.
     :param metric: The metric (``"return"``, ``"success"`` or ``"spl"``).
@@ -156,7 +175,7 @@ def in_context_gain(curve: dict[str, Any] | None, metric: str = "return") -> flo
     """
     if not curve:
         return None
-    values = [v for v in common_episodes(curve).get(metric) or [] if v is not None]
+    values = [v for v in balanced_episodes(curve).get(metric) or [] if v is not None]
     if len(values) < 2:
         return None
     return float(np.mean(values[1:]) - values[0])
