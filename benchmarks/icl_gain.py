@@ -13,7 +13,8 @@ yardstick for a memory agent's.
 
 A trial's gain uses its first ``--episodes`` episodes (10 by default): the mean return of episodes 2..K minus the
 first's, with ``K`` the number it reached, up to ``--episodes``. A trial with a single episode has no gain and is
-left out. ``--metric success`` (or ``spl``) takes the gain of that per-episode value instead of the return.
+left out. ``--metric success`` (or ``spl``) takes the gain of that per-episode value instead of the return;
+``--metric return success spl`` reports each from one evaluation.
 
 Where trials finish different numbers of episodes, a late episode index is finished only by the trials whose
 earlier episodes were short (often: succeeded), so the mean by episode index rises past the indices every trial
@@ -29,6 +30,7 @@ from __future__ import annotations
 import argparse
 import importlib.util
 import json
+from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
@@ -85,21 +87,25 @@ def by_episode(episode_returns: list[list[float]], episodes: int = 10) -> list[f
     return [float(np.mean(values)) for values in reached if values]
 
 
-def evaluate_trials(model, env, n_trials: int, metric: str = "return") -> tuple[list[list[float]], list[float]]:
+def evaluate_trials(
+    model, env, n_trials: int, metrics: Sequence[str] = ("return",)
+) -> tuple[dict[str, list[list[float]]], list[float]]:
     """
     Run ``n_trials`` trials of ``model`` with deterministic actions, one at a time.
 
     :param model: The agent.
     :param env: A one-env VecEnv of the trial env (seeded once by the caller, so each trial is a new task).
     :param n_trials: Trials to run.
-    :param metric: The key of ``info["inner_episode"]`` to read per episode: ``return``, or e.g. ``success``.
-    :return: Per trial, the ``metric`` of its finished episodes in order (``info["inner_episode"]``), and its
-        return (the episode cut off by the trial's end included).
+    :param metrics: The keys of ``info["inner_episode"]`` to read per episode: ``return``, and e.g. ``success``.
+    :return: Per metric, per trial, its value in each finished episode in order (``info["inner_episode"]``), and
+        each trial's return (the episode cut off by the trial's end included).
     """
-    episodes, totals = [], []
+    episodes: dict[str, list[list[float]]] = {metric: [] for metric in metrics}
+    totals = []
     for _ in range(n_trials):
-        result = evaluate_episodes(model, env, 1, trial=True, metrics=(metric,))
-        episodes.append([float(v) for v in result["icl"].get(metric, [])])
+        result = evaluate_episodes(model, env, 1, trial=True, metrics=tuple(metrics))
+        for metric in metrics:
+            episodes[metric].append([float(v) for v in result["icl"].get(metric, [])])
         totals.append(result["return_mean"])
     return episodes, totals
 
@@ -119,7 +125,10 @@ def main() -> None:
     parser.add_argument("--episodes", type=int, default=10, help="the first episodes of a trial that count")
     parser.add_argument("--seed", type=int, default=123, help="seed of the evaluation env (compare's is another)")
     parser.add_argument(
-        "--metric", default="return", help="the per-episode value the gain is of: return (default), success or spl"
+        "--metric",
+        nargs="+",
+        default=["return"],
+        help="the per-episode values the gain is of, from one evaluation: return (default), success, spl",
     )
     parser.add_argument(
         "--balanced",
@@ -135,31 +144,35 @@ def main() -> None:
     th.set_num_threads(1)
     eval_modes = _sibling("eval_modes")  # its loader of final models, and the run's env with its VecNormalize statistics
     env_id = json.loads((args.folder / "results.json").read_text())["env"]
-    seeds: dict[str, list[float]] = {}
+    seeds: dict[tuple[str, str], list[float]] = {}
     for algo, path, model in eval_modes.final_models(args.folder, args.algos):
         env = eval_modes.make_eval_env(env_id, path, args.seed)
         if not is_trial_env(env):
             raise SystemExit(f"{env_id} does not run trials (no TrialWrapper): it has no in-context gain")
-        returns, totals = evaluate_trials(model, env, args.trials, args.metric)
-        if args.balanced is None:
-            gains, which = trial_gains(returns, args.episodes), f"over {args.episodes} episodes at most"
-        else:
-            gains, n, left_out = balanced_gains(returns, args.balanced or None)
-            which = f"balanced over episodes 1-{n}, {left_out} trials left out"
-        low, high = bootstrap_ci(gains, statistic=np.mean)
-        seeds.setdefault(algo, []).append(float(gains.mean()))
-        curve = ", ".join(
-            f"{v:.2f} ({n})" for v, n in zip(by_episode(returns, args.episodes), reached(returns, args.episodes), strict=True)
-        )
-        print(
-            f"{algo} {path.parents[2].name}: {args.metric} gain {gains.mean():+.3f} [{low:+.3f}, {high:+.3f}] over "
-            f"{len(gains)} trials ({which}), trial return {np.mean(totals):.2f}; by episode (trials reaching it) {curve}"
-        )
-    for algo, values in seeds.items():
+        episodes, totals = evaluate_trials(model, env, args.trials, args.metric)
+        for metric in args.metric:
+            returns = episodes[metric]
+            if args.balanced is None:
+                gains, which = trial_gains(returns, args.episodes), f"over {args.episodes} episodes at most"
+            else:
+                gains, n, left_out = balanced_gains(returns, args.balanced or None)
+                which = f"balanced over episodes 1-{n}, {left_out} trials left out"
+            low, high = bootstrap_ci(gains, statistic=np.mean)
+            seeds.setdefault((algo, metric), []).append(float(gains.mean()))
+            curve = ", ".join(
+                f"{v:.2f} ({n})"
+                for v, n in zip(by_episode(returns, args.episodes), reached(returns, args.episodes), strict=True)
+            )
+            print(
+                f"{algo} {path.parents[2].name}: {metric} gain {gains.mean():+.3f} [{low:+.3f}, {high:+.3f}] over "
+                f"{len(gains)} trials ({which}), trial return {np.mean(totals):.2f}; by episode (trials reaching it) "
+                f"{curve}"
+            )
+    for (algo, metric), values in seeds.items():
         summary = seed_summary(values)
         low, high = summary["iqm_ci"]
         per_seed = ", ".join(f"{v:+.3f}" for v in values)
-        print(f"{algo}: gains per seed {per_seed}; IQM {summary['iqm']:+.3f} [{low:+.3f}, {high:+.3f}]")
+        print(f"{algo}: {metric} gains per seed {per_seed}; IQM {summary['iqm']:+.3f} [{low:+.3f}, {high:+.3f}]")
 
 
 if __name__ == "__main__":

@@ -350,18 +350,20 @@ def test_icl_gain_evaluates_each_trials_episodes():
     env.seed(0)
     model = PPO("MlpPolicy", env, n_steps=16, batch_size=16, seed=0)
     episodes, totals = icl.evaluate_trials(model, env, 3)
-    assert len(episodes) == len(totals) == 3
-    for returns, total in zip(episodes, totals, strict=True):
+    assert list(episodes) == ["return"] and len(episodes["return"]) == len(totals) == 3
+    for returns, total in zip(episodes["return"], totals, strict=True):
         # Episodes of at most 4 steps in a 12-step trial: at least 3 finish, and their returns are in the total.
         assert len(returns) >= 3 and all(0.0 <= r <= 2.0 for r in returns)
         assert sum(returns) <= total <= sum(returns) + 2.0
-    # The gain of another per-episode value: success, 1.0 exactly where the episode earned the key's and the door's 1.
+    # Several per-episode values from one evaluation: success is 1.0 exactly where the episode earned the key's and
+    # the door's 1, and the returns are those of a run of the return alone.
     env.seed(0)
-    successes, _ = icl.evaluate_trials(model, env, 3, metric="success")
+    both, _ = icl.evaluate_trials(model, env, 3, metrics=("return", "success"))
     env.seed(0)
     again, _ = icl.evaluate_trials(model, env, 3)
-    assert [len(t) for t in successes] == [len(t) for t in again]
-    for trial_successes, trial_returns in zip(successes, again, strict=True):
+    assert both["return"] == again["return"]
+    assert [len(t) for t in both["success"]] == [len(t) for t in again["return"]]
+    for trial_successes, trial_returns in zip(both["success"], both["return"], strict=True):
         assert set(trial_successes) <= {0.0, 1.0}
         assert trial_successes == [float(r == 2.0) for r in trial_returns]
 
