@@ -20,9 +20,10 @@ Where trials finish different numbers of episodes, a late episode index is finis
 earlier episodes were short (often: succeeded), so the mean by episode index rises past the indices every trial
 finished, even for a memoryless policy. The gain above takes each trial's own later episodes, which keeps most of
 that selection out, but not all of it: the episode that the trial's end cuts off, not counted, is more often a
-long, failed one. ``--balanced`` counts exactly the first ``N`` episodes of every trial, ``N`` the fewest that any
-trial finished (or ``--balanced N``: then the trials that finished fewer are left out, and counted), so every
-episode index is a mean over the same trials; this is the gain ``sb3-memo compare`` reports.
+long, failed one. So each run also gets the balanced gain: over exactly the first ``N`` episodes of every trial,
+``N`` the fewest that any trial finished (or ``--balanced N``: then the trials that finished fewer are left out, and
+counted), so every episode index is a mean over the same trials; this is the gain ``sb3-memo compare`` reports.
+``--json`` keeps every trial's per-episode values, to compute other statistics without evaluating again.
 """
 
 from __future__ import annotations
@@ -132,47 +133,57 @@ def main() -> None:
     )
     parser.add_argument(
         "--balanced",
-        nargs="?",
         type=int,
-        const=0,
         default=None,
         metavar="N",
-        help="the gain over the same first N episodes of every trial (no N: the fewest any trial finished); "
-        "trials that finished fewer are left out",
+        help="N of the balanced gain, over the same first N episodes of every trial (default: the fewest any trial "
+        "finished); trials that finished fewer are left out",
     )
+    parser.add_argument("--json", type=Path, default=None, help="also write every trial's per-episode values here")
     args = parser.parse_args()
     th.set_num_threads(1)
     eval_modes = _sibling("eval_modes")  # its loader of final models, and the run's env with its VecNormalize statistics
     env_id = json.loads((args.folder / "results.json").read_text())["env"]
-    seeds: dict[tuple[str, str], list[float]] = {}
+    seeds: dict[tuple[str, str, str], list[float]] = {}
+    records = []
     for algo, path, model in eval_modes.final_models(args.folder, args.algos):
         env = eval_modes.make_eval_env(env_id, path, args.seed)
         if not is_trial_env(env):
             raise SystemExit(f"{env_id} does not run trials (no TrialWrapper): it has no in-context gain")
         episodes, totals = evaluate_trials(model, env, args.trials, args.metric)
+        run = path.parents[2].name
+        records.append(dict(algo=algo, run=run, env_seed=args.seed, episodes=episodes, trial_returns=totals))
         for metric in args.metric:
             returns = episodes[metric]
-            if args.balanced is None:
-                gains, which = trial_gains(returns, args.episodes), f"over {args.episodes} episodes at most"
-            else:
-                gains, n, left_out = balanced_gains(returns, args.balanced or None)
-                which = f"balanced over episodes 1-{n}, {left_out} trials left out"
-            low, high = bootstrap_ci(gains, statistic=np.mean)
-            seeds.setdefault((algo, metric), []).append(float(gains.mean()))
+            gains_of = {"per-trial": trial_gains(returns, args.episodes)}
+            try:
+                gains_of["balanced"], n, left_out = balanced_gains(returns, args.balanced)
+                balanced_over = f"over episodes 1-{n} ({left_out} trials left out)"
+            except ValueError as error:  # some trial finished a single episode: only --balanced N >= 2 has a gain
+                balanced_over = f"none ({error})"
+            parts = []
+            for kind, gains in gains_of.items():
+                if len(gains) == 0:
+                    continue
+                low, high = bootstrap_ci(gains, statistic=np.mean)
+                seeds.setdefault((algo, metric, kind), []).append(float(gains.mean()))
+                parts.append(f"{kind} {gains.mean():+.3f} [{low:+.3f}, {high:+.3f}]")
             curve = ", ".join(
-                f"{v:.2f} ({n})"
-                for v, n in zip(by_episode(returns, args.episodes), reached(returns, args.episodes), strict=True)
+                f"{v:.2f} ({k})"
+                for v, k in zip(by_episode(returns, args.episodes), reached(returns, args.episodes), strict=True)
             )
             print(
-                f"{algo} {path.parents[2].name}: {metric} gain {gains.mean():+.3f} [{low:+.3f}, {high:+.3f}] over "
-                f"{len(gains)} trials ({which}), trial return {np.mean(totals):.2f}; by episode (trials reaching it) "
-                f"{curve}"
+                f"{algo} {run}: {metric} gains {', '.join(parts)} (per-trial: {len(gains_of['per-trial'])} trials, "
+                f"episodes 2-{args.episodes} at most; balanced: {balanced_over}); trial return {np.mean(totals):.2f}; "
+                f"by episode (trials reaching it) {curve}"
             )
-    for (algo, metric), values in seeds.items():
+    for (algo, metric, kind), values in seeds.items():
         summary = seed_summary(values)
         low, high = summary["iqm_ci"]
         per_seed = ", ".join(f"{v:+.3f}" for v in values)
-        print(f"{algo}: {metric} gains per seed {per_seed}; IQM {summary['iqm']:+.3f} [{low:+.3f}, {high:+.3f}]")
+        print(f"{algo}: {kind} {metric} gains per seed {per_seed}; IQM {summary['iqm']:+.3f} [{low:+.3f}, {high:+.3f}]")
+    if args.json is not None:
+        args.json.write_text(json.dumps(dict(folder=str(args.folder), trials=args.trials, models=records)))
 
 
 if __name__ == "__main__":
