@@ -178,7 +178,8 @@ sb3_memo/DarkKeyToDoorTrial-v0:
 # success 0.31, SPL 0.25 per episode; memoryless PPO 9.7, 0.31, 0.26. No in-context gain yet (success by episode
 # 0.30, 0.25, 0.40, 0.35). 4104 s (513 env-steps/s, with 1-3 other runs on the 2 cores). Without the shaping
 # (--env-kwargs geodesic_shaping:0.0) or the reward in the token (prev_reward:False), 2026-12-25: no gain either,
-# success 0.24-0.30 against the memoryless PPO's 0.29-0.46 (docs/guide/learning_log.md, MultiGoalPointMaze trial).
+# success 0.24-0.30 against the memoryless PPO's 0.29-0.46. At gamma 0.995, with two layers or one (3 seeds, 1965-2718 s
+# per run): no gain either, success 0.26-0.33 (docs/guide/learning_log.md, MultiGoalPointMaze trial).
 sb3_memo/MultiGoalPointMazeTrial-v0:
   normalize: True
   n_envs: 4
