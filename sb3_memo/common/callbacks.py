@@ -146,9 +146,9 @@ def balanced_episodes(curve: dict[str, Any]) -> dict[str, Any]:
     """
     ``curve`` cut to the episode indices that every trial of it finished.
 
-    Each index is then a mean over the same trials. A later index is finished only by the trials whose earlier
-    episodes were short (often: succeeded), so averaging it over those alone reads that selection as an
-    in-context gain, even for a memoryless policy.
+    Each index is then a mean over the same trials (those that finished an episode at all). A later index is
+    finished only by the trials whose earlier episodes were short (often: succeeded), so averaging it over those
+    alone reads that selection as an in-context gain, even for a memoryless policy.
 
     :param curve: An in-context-learning curve (:func:`icl_curve`).
     :return: The cut curve (``curve`` itself when it has no ``n_trials``).
