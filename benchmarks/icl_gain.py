@@ -84,8 +84,8 @@ def reached(episode_returns: list[list[float]], episodes: int = 10) -> list[int]
 
 def by_episode(episode_returns: list[list[float]], episodes: int = 10) -> list[float]:
     """The mean return by episode index over the trials that reached it, for the first ``episodes`` indices."""
-    reached = [[r[k] for r in episode_returns if len(r) > k] for k in range(episodes)]
-    return [float(np.mean(values)) for values in reached if values]
+    at_index = [[r[k] for r in episode_returns if len(r) > k] for k in range(episodes)]
+    return [float(np.mean(values)) for values in at_index if values]
 
 
 def evaluate_trials(
