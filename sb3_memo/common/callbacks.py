@@ -125,38 +125,23 @@ def icl_curve(trials: list[list[dict[str, Any]]], metrics: Sequence[str] = ICL_M
     return curve
 
 
-def common_episodes(curve: dict[str, Any]) -> dict[str, Any]:
+def common_episodes(curve: dict[str, Any], share: float = 0.5) -> dict[str, Any]:
     """
-    ``curve`` cut to the episode indices that at least half of its trials reached.
+    ``curve`` cut to the episode indices that at least ``share`` of its trials finished.
 
-    Later indices are reached only by the trials whose episodes were short, often one or two of them: their mean
-    is noise and would read as an in-context gain (or loss) that is not there.
+    A later index is finished only by the trials whose earlier episodes were short (often: succeeded), so its
+    mean is taken over a selected few and would read as an in-context gain (or loss) that is not there. The plots
+    keep half of the trials; :func:`in_context_gain` takes ``share=1``, so that every index is a mean over the same
+    trials (those that finished an episode at all).
 
     :param curve: An in-context-learning curve (:func:`icl_curve`).
+    :param share: Fraction of the trials (those that finished a first episode) an index must keep.
     :return: The cut curve (``curve`` itself when it has no ``n_trials``).
     """
     counts = curve.get("n_trials")
     if not counts:
         return curve
-    keep = sum(1 for n in counts if n >= counts[0] / 2)
-    return {k: (v[:keep] if isinstance(v, list) else v) for k, v in curve.items()}
-
-
-def balanced_episodes(curve: dict[str, Any]) -> dict[str, Any]:
-    """
-    ``curve`` cut to the episode indices that every trial of it finished.
-
-    Each index is then a mean over the same trials (those that finished an episode at all). A later index is
-    finished only by the trials whose earlier episodes were short (often: succeeded), so averaging it over those
-    alone reads that selection as an in-context gain, even for a memoryless policy.
-
-    :param curve: An in-context-learning curve (:func:`icl_curve`).
-    :return: The cut curve (``curve`` itself when it has no ``n_trials``).
-    """
-    counts = curve.get("n_trials")
-    if not counts:
-        return curve
-    keep = sum(1 for n in counts if n == counts[0])
+    keep = sum(1 for n in counts if n >= share * counts[0])
     return {k: (v[:keep] if isinstance(v, list) else v) for k, v in curve.items()}
 
 
@@ -164,7 +149,7 @@ def in_context_gain(curve: dict[str, Any] | None, metric: str = "return") -> flo
     """
     How much the later episodes of a trial beat its first: the mean of ``metric`` over episode indices ``2..K``
     minus its value at the first episode, where ``K`` is the last index that every trial finished
-    (:func:`balanced_episodes`), so that each index is averaged over the same trials.
+    (:func:`common_episodes` with ``share=1``), so that each index is averaged over the same trials.
 
     A memoryless policy has no gain in expectation (where a trial's episodes are alike); a policy that learns in
     context has a positive one.
@@ -175,7 +160,7 @@ def in_context_gain(curve: dict[str, Any] | None, metric: str = "return") -> flo
     """
     if not curve:
         return None
-    values = [v for v in balanced_episodes(curve).get(metric) or [] if v is not None]
+    values = [v for v in common_episodes(curve, share=1.0).get(metric) or [] if v is not None]
     if len(values) < 2:
         return None
     return float(np.mean(values[1:]) - values[0])

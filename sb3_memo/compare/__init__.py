@@ -21,7 +21,7 @@ Top to bottom, one module each:
 """
 
 from sb3_memo.common.callbacks import evaluate_episodes as evaluate
-from sb3_memo.common.callbacks import balanced_episodes, common_episodes, icl_curve, in_context_gain
+from sb3_memo.common.callbacks import common_episodes, icl_curve, in_context_gain
 from sb3_memo.compare.cli import add_arguments, main
 from sb3_memo.compare.plan import (
     DEFAULT_THRESHOLDS,
@@ -96,7 +96,6 @@ __all__ = [
     "acting_config",
     "add_arguments",
     "attach_checkpoints",
-    "balanced_episodes",
     "build_runs",
     "common_episodes",
     "config_entry",
