@@ -23,7 +23,16 @@ that selection out, but not all of it: the episode that the trial's end cuts off
 long, failed one. So each run also gets the balanced gain: over exactly the first ``N`` episodes of every trial,
 ``N`` the fewest that any trial finished (or ``--balanced N``: then the trials that finished fewer are left out, and
 counted), so every episode index is a mean over the same trials; this is the gain ``sb3-memo compare`` reports.
-``--json`` keeps every trial's per-episode values, to compute other statistics without evaluating again.
+``--json`` keeps every trial's per-episode values, to compute other statistics without evaluating again;
+``--from-json FILE ...`` reports the gains of such files without evaluating.
+
+With ``--metric success spl`` (success and another value) each run also gets that value's gain after a first
+success: over the trials whose first episode succeeded, the mean SPL of their later successful episodes (within the
+balanced gain's ``N``) minus the first's. Where success is mostly set by the task's layout, a trial that failed its
+first episode fails its later ones too, and the gains above are near 0 for any agent; this one asks whether, having
+found the target once, the agent goes back more directly. Among one task's successful episodes a memoryless
+policy's SPLs are exchangeable, so its gain here is 0 in expectation, up to what the trial's features let it tell
+apart (its time feature, the previous reward at an episode's first step).
 """
 
 from __future__ import annotations
@@ -76,6 +85,29 @@ def balanced_gains(episode_returns: list[list[float]], episodes: int | None = No
     return gains, n, len(episode_returns) - len(kept)
 
 
+def gains_after_success(successes: list[list[float]], values: list[list[float]], episodes: int) -> np.ndarray:
+    """
+    Per trial whose first episode succeeded: the mean value of its later successful episodes minus the first's.
+
+    Over episodes ``1..episodes`` only, which every trial counted must have finished. Among the successful episodes
+    of one task, a memoryless policy's values (e.g. SPL) are exchangeable, so its gain here is 0 in expectation; a
+    memory agent that goes back to where it found the target takes shorter paths after its first success.
+
+    :param successes: Per trial, each episode's success (0 or 1) in order.
+    :param values: Per trial, the value compared (e.g. SPL), in the same episodes.
+    :param episodes: The episodes of a trial that count (``N`` of the balanced gain, so none is cut off by the trial's end).
+    :return: One gain per trial that finished ``episodes`` episodes, succeeded in the first, and in a later one.
+    """
+    gains = []
+    for success, value in zip(successes, values, strict=True):
+        if len(success) < episodes or success[0] < 0.5:
+            continue
+        later = [v for s, v in zip(success[1:episodes], value[1:episodes], strict=True) if s >= 0.5]
+        if later:
+            gains.append(np.mean(later) - value[0])
+    return np.array(gains, dtype=float)
+
+
 def reached(episode_returns: list[list[float]], episodes: int = 10) -> list[int]:
     """How many trials finished each of the first ``episodes`` episode indices."""
     counts = [sum(len(r) > k for r in episode_returns) for k in range(episodes)]
@@ -118,9 +150,54 @@ def _sibling(name: str):
     return module
 
 
+def report(records: list[dict], metrics: Sequence[str], episodes: int = 10, balanced: int | None = None) -> None:
+    """
+    Print each model's gains and by-episode curve, then per algo the seeds' gains with their interquartile mean.
+
+    :param records: Per model, ``algo``, ``run``, ``episodes`` (per metric, per trial, the episodes' values) and
+        ``trial_returns``, as :func:`main` evaluates them and ``--json`` keeps them.
+    :param metrics: The metrics to report, each a key of every record's ``episodes``.
+    :param episodes: The most episodes of a trial that count in the per-trial gain.
+    :param balanced: ``N`` of the balanced gain (``None``: the fewest any trial finished).
+    """
+    seeds: dict[tuple[str, str, str], list[float]] = {}
+    for record in records:
+        algo, run, totals = record["algo"], record["run"], record["trial_returns"]
+        for metric in metrics:
+            returns = record["episodes"][metric]
+            gains_of = {"per-trial": trial_gains(returns, episodes)}
+            n = None
+            try:
+                gains_of["balanced"], n, left_out = balanced_gains(returns, balanced)
+                balanced_over = f"over episodes 1-{n} ({left_out} trials left out)"
+            except ValueError as error:  # some trial finished a single episode: only --balanced N >= 2 has a gain
+                balanced_over = f"none ({error})"
+            if n is not None and metric != "success" and "success" in record["episodes"]:
+                gains_of["after a first success"] = gains_after_success(record["episodes"]["success"], returns, n)
+            parts = []
+            for kind, gains in gains_of.items():
+                if len(gains) == 0:
+                    continue
+                low, high = bootstrap_ci(gains, statistic=np.mean)
+                seeds.setdefault((algo, metric, kind), []).append(float(gains.mean()))
+                parts.append(f"{kind} {gains.mean():+.3f} [{low:+.3f}, {high:+.3f}] ({len(gains)} trials)")
+            curve = ", ".join(
+                f"{v:.2f} ({k})" for v, k in zip(by_episode(returns, episodes), reached(returns, episodes), strict=True)
+            )
+            print(
+                f"{algo} {run}: {metric} gains {', '.join(parts)} (per-trial: episodes 2-{episodes} at most; balanced: "
+                f"{balanced_over}); trial return {np.mean(totals):.2f}; by episode (trials reaching it) {curve}"
+            )
+    for (algo, metric, kind), values in seeds.items():
+        summary = seed_summary(values)
+        low, high = summary["iqm_ci"]
+        per_seed = ", ".join(f"{v:+.3f}" for v in values)
+        print(f"{algo}: {kind} {metric} gains per seed {per_seed}; IQM {summary['iqm']:+.3f} [{low:+.3f}, {high:+.3f}]")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("folder", type=Path, help="the --out folder of a compare on a trial env")
+    parser.add_argument("folder", type=Path, nargs="?", help="the --out folder of a compare on a trial env")
     parser.add_argument("--algos", nargs="+", default=None, help="algos to evaluate (default: every algo of the folder)")
     parser.add_argument("--trials", type=int, default=100, help="trials per final model")
     parser.add_argument("--episodes", type=int, default=10, help="the first episodes of a trial that count")
@@ -128,8 +205,9 @@ def main() -> None:
     parser.add_argument(
         "--metric",
         nargs="+",
-        default=["return"],
-        help="the per-episode values the gain is of, from one evaluation: return (default), success, spl",
+        default=None,
+        help="the per-episode values the gain is of, from one evaluation: return (default), success, spl; with "
+        "success and another, also that one's gain after a first-episode success",
     )
     parser.add_argument(
         "--balanced",
@@ -140,48 +218,38 @@ def main() -> None:
         "finished); trials that finished fewer are left out",
     )
     parser.add_argument("--json", type=Path, default=None, help="also write every trial's per-episode values here")
+    parser.add_argument(
+        "--from-json",
+        type=Path,
+        nargs="+",
+        default=None,
+        metavar="FILE",
+        help="report the gains of earlier --json files instead of evaluating (their metrics, or --metric if given)",
+    )
     args = parser.parse_args()
+    if args.from_json is not None:
+        saved = [json.loads(path.read_text()) for path in args.from_json]
+        records = [record for data in saved for record in data["models"]]
+        metrics = args.metric or (list(records[0]["episodes"]) if records else [])
+        missing = sorted({m for record in records for m in metrics if m not in record["episodes"]})
+        if missing:
+            raise SystemExit(f"{missing} not in the --from-json files: evaluate again with --metric {' '.join(missing)}")
+        report(records, metrics, args.episodes, args.balanced)
+        return
+    if args.folder is None:
+        parser.error("give a compare folder to evaluate, or --from-json FILE")
+    metrics = args.metric or ["return"]
     th.set_num_threads(1)
     eval_modes = _sibling("eval_modes")  # its loader of final models, and the run's env with its VecNormalize statistics
     env_id = json.loads((args.folder / "results.json").read_text())["env"]
-    seeds: dict[tuple[str, str, str], list[float]] = {}
     records = []
     for algo, path, model in eval_modes.final_models(args.folder, args.algos):
         env = eval_modes.make_eval_env(env_id, path, args.seed)
         if not is_trial_env(env):
             raise SystemExit(f"{env_id} does not run trials (no TrialWrapper): it has no in-context gain")
-        episodes, totals = evaluate_trials(model, env, args.trials, args.metric)
-        run = path.parents[2].name
-        records.append(dict(algo=algo, run=run, env_seed=args.seed, episodes=episodes, trial_returns=totals))
-        for metric in args.metric:
-            returns = episodes[metric]
-            gains_of = {"per-trial": trial_gains(returns, args.episodes)}
-            try:
-                gains_of["balanced"], n, left_out = balanced_gains(returns, args.balanced)
-                balanced_over = f"over episodes 1-{n} ({left_out} trials left out)"
-            except ValueError as error:  # some trial finished a single episode: only --balanced N >= 2 has a gain
-                balanced_over = f"none ({error})"
-            parts = []
-            for kind, gains in gains_of.items():
-                if len(gains) == 0:
-                    continue
-                low, high = bootstrap_ci(gains, statistic=np.mean)
-                seeds.setdefault((algo, metric, kind), []).append(float(gains.mean()))
-                parts.append(f"{kind} {gains.mean():+.3f} [{low:+.3f}, {high:+.3f}]")
-            curve = ", ".join(
-                f"{v:.2f} ({k})"
-                for v, k in zip(by_episode(returns, args.episodes), reached(returns, args.episodes), strict=True)
-            )
-            print(
-                f"{algo} {run}: {metric} gains {', '.join(parts)} (per-trial: {len(gains_of['per-trial'])} trials, "
-                f"episodes 2-{args.episodes} at most; balanced: {balanced_over}); trial return {np.mean(totals):.2f}; "
-                f"by episode (trials reaching it) {curve}"
-            )
-    for (algo, metric, kind), values in seeds.items():
-        summary = seed_summary(values)
-        low, high = summary["iqm_ci"]
-        per_seed = ", ".join(f"{v:+.3f}" for v in values)
-        print(f"{algo}: {kind} {metric} gains per seed {per_seed}; IQM {summary['iqm']:+.3f} [{low:+.3f}, {high:+.3f}]")
+        episodes, totals = evaluate_trials(model, env, args.trials, metrics)
+        records.append(dict(algo=algo, run=path.parents[2].name, env_seed=args.seed, episodes=episodes, trial_returns=totals))
+    report(records, metrics, args.episodes, args.balanced)
     if args.json is not None:
         args.json.write_text(json.dumps(dict(folder=str(args.folder), trials=args.trials, models=records)))
 

@@ -339,6 +339,63 @@ def test_icl_gain_balanced_removes_the_selection_of_a_memoryless_policy():
     assert abs(gains.mean()) < 3 * gains.std() / np.sqrt(len(gains))
 
 
+def test_icl_gain_after_a_first_success_compares_later_successes_with_the_first():
+    icl = load_script("icl_gain")
+    successes = [[1.0, 0.0, 1.0], [0.0, 1.0, 1.0], [1.0, 0.0, 0.0], [1.0, 1.0, 1.0, 1.0], [1.0, 1.0]]
+    spls = [[0.5, 0.0, 0.9], [0.0, 0.7, 0.8], [0.4, 0.0, 0.0], [0.6, 0.8, 1.0, 0.2], [0.3, 0.9]]
+    # N = 3: a failed first episode, no later success, or fewer than 3 episodes leave a trial out; the fourth
+    # episode is past N.
+    np.testing.assert_allclose(icl.gains_after_success(successes, spls, 3), [0.4, 0.3])
+    np.testing.assert_allclose(icl.gains_after_success(successes, spls, 2), [0.2, 0.6])
+
+
+def test_icl_gain_after_a_first_success_is_zero_without_memory_and_positive_with_it():
+    icl = load_script("icl_gain")
+    rng = np.random.default_rng(0)
+
+    def trials(memory: bool, n: int = 4000) -> tuple[list[list[float]], list[list[float]]]:
+        # Each task has its own chance of success; a success's SPL is drawn per episode, and an agent with memory
+        # adds 0.2 to it once it has found the target in the trial.
+        successes, spls = [], []
+        for _ in range(n):
+            p, found, s_trial, spl_trial = rng.random(), False, [], []
+            for _ in range(4):
+                success = rng.random() < p
+                spl = min(1.0, rng.uniform(0.3, 0.8) + (0.2 if memory and found else 0.0)) if success else 0.0
+                found = found or success
+                s_trial.append(float(success))
+                spl_trial.append(spl)
+            successes.append(s_trial)
+            spls.append(spl_trial)
+        return successes, spls
+
+    memoryless = icl.gains_after_success(*trials(memory=False), 4)
+    assert abs(memoryless.mean()) < 3 * memoryless.std() / np.sqrt(len(memoryless))
+    with_memory = icl.gains_after_success(*trials(memory=True), 4)
+    assert with_memory.mean() > 0.15
+
+
+def test_icl_gain_reports_saved_evaluations(tmp_path, capsys, monkeypatch):
+    icl = load_script("icl_gain")
+    record = dict(
+        algo="memo_ppo",
+        run="seed0",
+        episodes={"success": [[1.0, 1.0], [0.0, 1.0]], "spl": [[0.5, 0.9], [0.0, 0.6]]},
+        trial_returns=[3.0, 1.0],
+    )
+    saved = tmp_path / "gains.json"
+    saved.write_text(json.dumps(dict(folder="x", trials=2, models=[record])))
+    monkeypatch.setattr("sys.argv", ["icl_gain.py", "--from-json", str(saved)])
+    icl.main()
+    out = capsys.readouterr().out
+    # Both metrics from the file; SPL's gain after a first success is the one trial's 0.9 - 0.5.
+    assert "memo_ppo seed0: success gains per-trial +0.500" in out
+    assert "after a first success +0.400" in out
+    monkeypatch.setattr("sys.argv", ["icl_gain.py", "--from-json", str(saved), "--metric", "return"])
+    with pytest.raises(SystemExit, match="--metric return"):
+        icl.main()
+
+
 def test_icl_gain_evaluates_each_trials_episodes():
     import gymnasium as gym
     from stable_baselines3 import PPO
