@@ -425,6 +425,34 @@ def test_icl_gain_evaluates_each_trials_episodes():
         assert trial_successes == [float(r == 2.0) for r in trial_returns]
 
 
+def test_maze_paths_records_each_trials_cell_paths_and_successes():
+    import gymnasium as gym
+    from stable_baselines3 import PPO
+    from stable_baselines3.common.vec_env import DummyVecEnv, VecNormalize
+
+    paths = load_script("maze_paths")
+    env = VecNormalize(
+        DummyVecEnv(
+            [lambda: gym.make("sb3_memo/MultiGoalPointMazeTrial-v0", maze_map="open", n_objects=1, horizon=15, trial_steps=40)]
+        )
+    )
+    env.seed(0)
+    maze = env.unwrapped.envs[0].unwrapped
+    model = PPO("MlpPolicy", env, n_steps=16, batch_size=16, seed=0)
+    trials = [paths.run_trial(model, env, maze) for _ in range(3)]
+    for cell, positions, successes in trials:
+        assert maze.free[cell]
+        # 40 steps: the start, then one row per step, and a NaN row after each of the finished episodes.
+        assert len(positions) == 1 + 39 + len(successes)
+        assert np.isnan(positions[:, 0]).sum() == len(successes) >= 2
+        assert set(successes) <= {0.0, 1.0}
+    grid = paths.success_by_cell(trials, maze.free.shape)
+    assert np.isnan(grid[~maze.free]).all()
+    for cell, _, _ in trials:
+        assert 0.0 <= grid[cell] <= 1.0
+    assert paths.success_by_cell([((1, 1), np.zeros((1, 2)), [1.0, 0.0, 1.0, 1.0, 0.0])], (3, 3))[1, 1] == 0.75
+
+
 def _results(folder: Path, runs: list[tuple[str, int]]) -> Path:
     folder.mkdir()
     evaluations = [{"env_steps": s, "return_mean": float(s), "success": s / 100} for s in (10, 20)]

@@ -179,7 +179,8 @@ sb3_memo/DarkKeyToDoorTrial-v0:
 # 0.30, 0.25, 0.40, 0.35). 4104 s (513 env-steps/s, with 1-3 other runs on the 2 cores). Without the shaping
 # (--env-kwargs geodesic_shaping:0.0) or the reward in the token (prev_reward:False), 2026-12-25: no gain either,
 # success 0.24-0.30 against the memoryless PPO's 0.29-0.46. At gamma 0.995, with two layers or one (3 seeds, 1965-2718 s
-# per run): no gain either, success 0.26-0.33 (docs/guide/learning_log.md, MultiGoalPointMaze trial).
+# per run): no gain either, success 0.26-0.33. With one object (1M, 3 seeds, 1285-1689 s per run): no gain either; both
+# agents learn to wait at the maze's centre (docs/guide/learning_log.md, MultiGoalPointMaze trial).
 sb3_memo/MultiGoalPointMazeTrial-v0:
   normalize: True
   n_envs: 4
