@@ -206,7 +206,7 @@ def main() -> None:
         "--metric",
         nargs="+",
         default=None,
-        help="the per-episode values the gain is of, from one evaluation: return (default), success, spl; with "
+        help="the per-episode values the gain is of, from one evaluation: return (default), success, spl, length; with "
         "success and another, also that one's gain after a first-episode success",
     )
     parser.add_argument(
