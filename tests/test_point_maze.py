@@ -130,6 +130,40 @@ def test_bfs_oracle_succeeds_with_high_spl(action_type):
     assert spls.mean() >= 0.8 and spls.min() >= 0.6
 
 
+def test_sighted_shaping_pays_progress_only_after_the_target_was_sensed():
+    env = MultiGoalPointMaze(maze_map=CORRIDOR, n_objects=2, position_noise=0.0, sighted_shaping=True)
+    # Object 1 lies 3 cells east of the spawn: out of sensing range (1.5 m) at the start.
+    options = {"object_cells": [(1, 2), (1, 4)], "spawn_cell": (1, 1), "target": 1}
+    obs, _ = env.reset(seed=0, options=options)
+    assert env.sighted.tolist() == [True, False] and obs[6] == 1.0 and obs[9] == 0.0
+    total, steps, first_sight = 0.0, 0, None
+    while True:
+        _, reward, terminated, truncated, info = env.step(bfs_waypoint_oracle(env))
+        total += reward
+        steps += 1
+        if first_sight is None:
+            if env.sighted[1]:
+                first_sight = env.geodesic_distance(*env.agent_xy)
+            else:
+                assert reward == pytest.approx(-0.003, abs=1e-12), "progress paid towards an unseen target"
+        if terminated or truncated:
+            break
+    assert info["success"] and first_sight is not None and first_sight <= 1.5
+    # From the first sighting on, the progress telescopes to the geodesic distance left at that step.
+    expected = 2.0 - 0.003 * steps + first_sight - env.geodesic_distance(*env.agent_xy)
+    assert total == pytest.approx(expected, abs=1e-6)
+
+    # The next episode of the same task is shaped from its first step: the target was sensed earlier in the trial.
+    env.reset(options={"new_task": False, "spawn_cell": (1, 1), "target": 1})
+    _, reward, *_ = env.step(3)  # push east, towards the target: a little progress on top of the slack penalty
+    assert reward > -0.003 + 1e-4
+    # A new layout forgets the sightings.
+    env.reset(options={**options, "object_cells": [(1, 3), (1, 4)]})
+    assert env.sighted.tolist() == [False, False]
+    _, reward, *_ = env.step(3)
+    assert reward == pytest.approx(-0.003, abs=1e-12)
+
+
 def test_random_policy_rarely_succeeds_and_has_low_spl():
     env = MultiGoalPointMaze(horizon=300)
     env.action_space.seed(0)

@@ -51,6 +51,9 @@ class MultiGoalPointMaze(gym.Env[np.ndarray, Any]):
     - Reward: ``-slack_penalty`` per step, ``+ geodesic_shaping * (d_prev - d)`` with ``d`` an approximate geodesic
       distance to the target (BFS cells plus the straight-line distance to the next cell on the BFS path), and
       ``+ success_bonus`` on success, which terminates the episode. Defaults are the paper's (2, 0.003, 1).
+      With ``sighted_shaping``, the progress term is paid only once the target has been within the sensing radius
+      since the task began (in this episode or an earlier one of the trial), so the shaped reward never points to
+      an object the agent has had no way to see.
     - The episode is truncated after ``horizon`` steps.
     - ``info["success"]`` on every step; at the episode end also ``info["spl"]``, ``info["path_length"]`` (``L``,
       metres travelled) and ``info["shortest_path_length"]`` (``L*``: the BFS geodesic ``d`` above from the spawn
@@ -69,6 +72,9 @@ class MultiGoalPointMaze(gym.Env[np.ndarray, Any]):
     :param success_bonus: reward for reaching the target
     :param slack_penalty: reward subtracted on every step
     :param geodesic_shaping: coefficient of the geodesic-progress reward; ``0`` turns shaping off
+    :param sighted_shaping: pay the geodesic progress only towards a target sensed earlier in the task. The paper
+        shapes towards every target (``False``); with it, progress towards an unseen object is not rewarded, so
+        waiting where the targets are nearest on average earns nothing and searching and remembering do
     :param position_noise: spawn noise, uniform in ``+-position_noise`` cells on each axis
     :param relative_position: observe the position relative to the episode's spawn point (odometry, as the
         paper's GPS) instead of in the maze frame
@@ -88,6 +94,7 @@ class MultiGoalPointMaze(gym.Env[np.ndarray, Any]):
         success_bonus: float = 2.0,
         slack_penalty: float = 0.003,
         geodesic_shaping: float = 1.0,
+        sighted_shaping: bool = False,
         position_noise: float = 0.25,
         relative_position: bool = False,
         render_mode: str | None = None,
@@ -105,6 +112,7 @@ class MultiGoalPointMaze(gym.Env[np.ndarray, Any]):
         self.success_bonus = float(success_bonus)
         self.slack_penalty = float(slack_penalty)
         self.geodesic_shaping = float(geodesic_shaping)
+        self.sighted_shaping = bool(sighted_shaping)
         self.position_noise = float(position_noise)
         self.relative_position = relative_position
         self.render_mode = render_mode
@@ -129,6 +137,10 @@ class MultiGoalPointMaze(gym.Env[np.ndarray, Any]):
 
         self.object_cells: list[Cell] | None = None
         self.object_xy = np.zeros((n_objects, 2))
+        # Which objects have been within the sensing radius since the layout was placed.
+        self.sighted = np.zeros(n_objects, dtype=bool)
+        self._in_range = np.zeros(n_objects, dtype=bool)
+        self._offsets = np.zeros((n_objects, 2))
         self.target = 0
         self.spawn_cell: Cell = self.free_cells[0]
         # Per target cell: BFS distances and, per cell, the centre of the next cell towards the target (lists for speed).
@@ -285,6 +297,7 @@ class MultiGoalPointMaze(gym.Env[np.ndarray, Any]):
         self._geodesic = self.geodesic_distance(*self._xy)
         # The episode succeeds on entering the success radius, so that much of the geodesic need not be travelled.
         self._shortest = max(self._geodesic - self.success_radius, 0.0)
+        self._sense()
         return self._obs(), {"success": False}
 
     def _set_layout(self, cells: Sequence[Sequence[int]]) -> None:
@@ -295,6 +308,7 @@ class MultiGoalPointMaze(gym.Env[np.ndarray, Any]):
             self._check_free(cell, "object_cells")
         self.object_cells = layout
         self.object_xy = np.array([self.cell_xy(cell) for cell in layout])
+        self.sighted[:] = False
 
     def _pick_spawn(self, spawn_cell: Sequence[int] | None) -> Cell:
         if spawn_cell is not None:
@@ -342,8 +356,11 @@ class MultiGoalPointMaze(gym.Env[np.ndarray, Any]):
         self._t += 1
         success = math.hypot(x - self._target_xy[0], y - self._target_xy[1]) <= self.success_radius
         geodesic = self.geodesic_distance(x, y)
-        reward = self.geodesic_shaping * (self._geodesic - geodesic) - self.slack_penalty
+        # Progress counts from the step after the first sighting, so the term telescopes to the distance then left.
+        shaped = not self.sighted_shaping or self.sighted[self.target]
+        reward = (self.geodesic_shaping * (self._geodesic - geodesic) if shaped else 0.0) - self.slack_penalty
         self._geodesic = geodesic
+        self._sense()
         if success:
             reward += self.success_bonus
         truncated = not success and self._t >= self.horizon
@@ -353,6 +370,11 @@ class MultiGoalPointMaze(gym.Env[np.ndarray, Any]):
             info["path_length"] = self._path_length
             info["shortest_path_length"] = self._shortest
         return self._obs(), reward, success, truncated, info
+
+    def _sense(self) -> None:
+        self._offsets = (self.object_xy - self._xy) / self.sensing_radius
+        self._in_range = (self._offsets * self._offsets).sum(axis=1) <= 1.0
+        self.sighted |= self._in_range
 
     def _obs(self) -> np.ndarray:
         k = self.n_objects
@@ -366,11 +388,10 @@ class MultiGoalPointMaze(gym.Env[np.ndarray, Any]):
         obs[2] = min(max(vx, -MAX_SPEED), MAX_SPEED) / MAX_SPEED
         obs[3] = min(max(vy, -MAX_SPEED), MAX_SPEED) / MAX_SPEED
         obs[4 + self.target] = 1.0
-        offsets = (self.object_xy - (x, y)) / self.sensing_radius
-        seen = (offsets * offsets).sum(axis=1) <= 1.0
+        seen = self._in_range
         sightings = obs[4 + k :].reshape(k, 3)
         sightings[seen, 0] = 1.0
-        sightings[seen, 1:] = offsets[seen]
+        sightings[seen, 1:] = self._offsets[seen]
         return obs
 
     def render(self) -> np.ndarray | None:
