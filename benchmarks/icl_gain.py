@@ -24,7 +24,9 @@ long, failed one. So each run also gets the balanced gain: over exactly the firs
 ``N`` the fewest that any trial finished (or ``--balanced N``: then the trials that finished fewer are left out, and
 counted), so every episode index is a mean over the same trials; this is the gain ``sb3-memo compare`` reports.
 ``--json`` keeps every trial's per-episode values, to compute other statistics without evaluating again;
-``--from-json FILE ...`` reports the gains of such files without evaluating.
+``--from-json FILE ...`` reports the gains of such files without evaluating. ``--plot FILE`` draws, per metric, each
+run's balanced curve (the mean by episode index over the same trials) and, with success among the metrics, each
+other metric's curve after a first success; a thick line is the mean over an algo's seeds.
 
 With ``--metric success spl`` (success and another value) each run also gets that value's gain after a first
 success: over the trials whose first episode succeeded, the mean SPL of their later successful episodes (within the
@@ -106,6 +108,23 @@ def gains_after_success(successes: list[list[float]], values: list[list[float]],
         if later:
             gains.append(np.mean(later) - value[0])
     return np.array(gains, dtype=float)
+
+
+def curve_after_success(successes: list[list[float]], values: list[list[float]], episodes: int) -> list[float]:
+    """
+    Over the trials whose first episode succeeded, the mean value of episode ``k`` among those that succeeded in it.
+
+    The curve of :func:`gains_after_success`: index 0 is the first episodes' mean, and an index none succeeded in is
+    ``nan``. Over episodes ``1..episodes`` of the trials that finished that many.
+
+    :param successes: Per trial, each episode's success (0 or 1) in order.
+    :param values: Per trial, the value compared (e.g. SPL), in the same episodes.
+    :param episodes: The episodes of a trial that count.
+    :return: One mean per episode index.
+    """
+    kept = [(s, v) for s, v in zip(successes, values, strict=True) if len(s) >= episodes and s[0] >= 0.5]
+    at_index = [[v[k] for s, v in kept if s[k] >= 0.5] for k in range(episodes)]
+    return [float(np.mean(x)) if x else float("nan") for x in at_index]
 
 
 def reached(episode_returns: list[list[float]], episodes: int = 10) -> list[int]:
@@ -195,6 +214,49 @@ def report(records: list[dict], metrics: Sequence[str], episodes: int = 10, bala
         print(f"{algo}: {kind} {metric} gains per seed {per_seed}; IQM {summary['iqm']:+.3f} [{low:+.3f}, {high:+.3f}]")
 
 
+def plot(records: list[dict], metrics: Sequence[str], out: Path, balanced: int | None = None) -> None:
+    """
+    Draw each run's balanced curve per metric and, with success among the metrics, the curves after a first success.
+
+    :param records: As :func:`report` takes them.
+    :param metrics: The metrics to draw.
+    :param out: The figure's file.
+    :param balanced: ``N`` of the balanced curves (``None``: per run, the fewest episodes any trial finished).
+    """
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    after = [m for m in metrics if m != "success" and "success" in metrics]
+    panels = [(m, False) for m in metrics] + [(m, True) for m in after]
+    fig, axes = plt.subplots(1, len(panels), figsize=(4 * len(panels), 3.4), squeeze=False)
+    algos = list(dict.fromkeys(record["algo"] for record in records))
+    for ax, (metric, after_success) in zip(axes[0], panels, strict=True):
+        for colour, algo in enumerate(algos):
+            curves = []
+            for record in (r for r in records if r["algo"] == algo):
+                values = record["episodes"][metric]
+                n = balanced or min(len(v) for v in values)
+                if after_success:
+                    curve = curve_after_success(record["episodes"]["success"], values, n)
+                else:
+                    curve = [float(np.mean([v[k] for v in values if len(v) >= n])) for k in range(n)]
+                curves.append(curve)
+                ax.plot(range(1, n + 1), curve, color=f"C{colour}", alpha=0.35, lw=1)
+            n = min(len(c) for c in curves)
+            mean = np.nanmean([c[:n] for c in curves], axis=0)
+            ax.plot(range(1, n + 1), mean, color=f"C{colour}", lw=2.5, marker="o", label=f"{algo} ({len(curves)})")
+            ax.set_xticks(range(1, n + 1))
+        ax.set_xlabel("episode of the trial")
+        ax.set_title(f"{metric}, after a first success" if after_success else f"{metric}, every trial")
+        ax.grid(alpha=0.3)
+    axes[0][0].legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(out, dpi=120)
+    plt.close(fig)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("folder", type=Path, nargs="?", help="the --out folder of a compare on a trial env")
@@ -218,6 +280,7 @@ def main() -> None:
         "finished); trials that finished fewer are left out",
     )
     parser.add_argument("--json", type=Path, default=None, help="also write every trial's per-episode values here")
+    parser.add_argument("--plot", type=Path, default=None, metavar="FILE", help="also draw the by-episode curves here")
     parser.add_argument(
         "--from-json",
         type=Path,
@@ -235,6 +298,8 @@ def main() -> None:
         if missing:
             raise SystemExit(f"{missing} not in the --from-json files: evaluate again with --metric {' '.join(missing)}")
         report(records, metrics, args.episodes, args.balanced)
+        if args.plot is not None:
+            plot(records, metrics, args.plot, args.balanced)
         return
     if args.folder is None:
         parser.error("give a compare folder to evaluate, or --from-json FILE")
@@ -250,6 +315,8 @@ def main() -> None:
         episodes, totals = evaluate_trials(model, env, args.trials, metrics)
         records.append(dict(algo=algo, run=path.parents[2].name, env_seed=args.seed, episodes=episodes, trial_returns=totals))
     report(records, metrics, args.episodes, args.balanced)
+    if args.plot is not None:
+        plot(records, metrics, args.plot, args.balanced)
     if args.json is not None:
         args.json.write_text(json.dumps(dict(folder=str(args.folder), trials=args.trials, models=records)))
 

@@ -347,6 +347,9 @@ def test_icl_gain_after_a_first_success_compares_later_successes_with_the_first(
     # episode is past N.
     np.testing.assert_allclose(icl.gains_after_success(successes, spls, 3), [0.4, 0.3])
     np.testing.assert_allclose(icl.gains_after_success(successes, spls, 2), [0.2, 0.6])
+    # Its curve: the trials kept at N = 3 are the first, third and fourth; per index, their successes' mean SPL.
+    np.testing.assert_allclose(icl.curve_after_success(successes, spls, 3), [0.5, 0.8, 0.95])
+    assert np.isnan(icl.curve_after_success([[1.0, 0.0]], [[0.5, 0.0]], 2)[1])
 
 
 def test_icl_gain_after_a_first_success_is_zero_without_memory_and_positive_with_it():
@@ -391,6 +394,10 @@ def test_icl_gain_reports_saved_evaluations(tmp_path, capsys, monkeypatch):
     # Both metrics from the file; SPL's gain after a first success is the one trial's 0.9 - 0.5.
     assert "memo_ppo seed0: success gains per-trial +0.500" in out
     assert "after a first success +0.400" in out
+    figure = tmp_path / "curves.png"
+    monkeypatch.setattr("sys.argv", ["icl_gain.py", "--from-json", str(saved), "--plot", str(figure)])
+    icl.main()
+    assert figure.stat().st_size > 10_000
     monkeypatch.setattr("sys.argv", ["icl_gain.py", "--from-json", str(saved), "--metric", "return"])
     with pytest.raises(SystemExit, match="--metric return"):
         icl.main()
