@@ -230,9 +230,13 @@ def plot(records: list[dict], metrics: Sequence[str], out: Path, balanced: int |
 
     after = [m for m in metrics if m != "success" and "success" in metrics]
     panels = [(m, False) for m in metrics] + [(m, True) for m in after]
-    fig, axes = plt.subplots(1, len(panels), figsize=(4 * len(panels), 3.4), squeeze=False)
+    cols = min(3, len(panels))
+    rows = -(-len(panels) // cols)
+    fig, axes = plt.subplots(rows, cols, figsize=(4 * cols, 3.4 * rows), squeeze=False)
+    for ax in axes.flat[len(panels) :]:
+        ax.set_visible(False)
     algos = list(dict.fromkeys(record["algo"] for record in records))
-    for ax, (metric, after_success) in zip(axes[0], panels, strict=True):
+    for ax, (metric, after_success) in zip(axes.flat, panels):
         for colour, algo in enumerate(algos):
             curves = []
             for record in (r for r in records if r["algo"] == algo):
