@@ -236,7 +236,7 @@ def plot(records: list[dict], metrics: Sequence[str], out: Path, balanced: int |
     for ax in axes.flat[len(panels) :]:
         ax.set_visible(False)
     algos = list(dict.fromkeys(record["algo"] for record in records))
-    for ax, (metric, after_success) in zip(axes.flat, panels):
+    for ax, (metric, after_success) in zip(axes.flat, panels, strict=False):  # the grid may have spare axes
         for colour, algo in enumerate(algos):
             curves = []
             for record in (r for r in records if r["algo"] == algo):
