@@ -53,7 +53,7 @@ class MultiGoalPointMaze(gym.Env[np.ndarray, Any]):
       ``+ success_bonus`` on success, which terminates the episode. Defaults are the paper's (2, 0.003, 1).
       With ``sighted_shaping``, the progress term is paid only once the target has been within the sensing radius
       since the task began (in this episode or an earlier one of the trial), so the shaped reward never points to
-      an object the agent has had no way to see.
+      an object the agent has had no way to see. ``env.sighted`` holds the per-object flags; a new layout clears them.
     - The episode is truncated after ``horizon`` steps.
     - ``info["success"]`` on every step; at the episode end also ``info["spl"]``, ``info["path_length"]`` (``L``,
       metres travelled) and ``info["shortest_path_length"]`` (``L*``: the BFS geodesic ``d`` above from the spawn
