@@ -182,8 +182,8 @@ sb3_memo/DarkKeyToDoorTrial-v0:
 # per run): no gain either, success 0.26-0.33. With one object (1M, 3 seeds, 1285-1689 s per run): no gain either; both
 # agents learn to wait at the maze's centre. With one object and progress paid only towards a target already seen
 # (--env-kwargs n_objects:1 sighted_shaping:True, 1M, 3 seeds, 1166-1388 s per run): the first in-context gain, SPL
-# rising over a trial's episodes (balanced gain IQM +0.10, memoryless PPO -0.02), also without the reward in the
-# token (docs/guide/learning_log.md, MultiGoalPointMaze trial).
+# rising over a trial's episodes (balanced gain IQM +0.10, memoryless PPO -0.02; without the reward in the token
+# +0.08 against +0.02), the memoryless PPO still succeeding more often (docs/guide/learning_log.md, MultiGoalPointMaze trial).
 sb3_memo/MultiGoalPointMazeTrial-v0:
   normalize: True
   n_envs: 4
