@@ -74,7 +74,7 @@ class MultiGoalPointMaze(gym.Env[np.ndarray, Any]):
     :param geodesic_shaping: coefficient of the geodesic-progress reward; ``0`` turns shaping off
     :param sighted_shaping: pay the geodesic progress only towards a target sensed earlier in the task. The paper
         shapes towards every target (``False``); with it, progress towards an unseen object is not rewarded, so
-        waiting where the targets are nearest on average earns nothing and searching and remembering do
+        waiting where the targets are nearest on average earns nothing, while searching and remembering do
     :param position_noise: spawn noise, uniform in ``+-position_noise`` cells on each axis
     :param relative_position: observe the position relative to the episode's spawn point (odometry, as the
         paper's GPS) instead of in the maze frame
