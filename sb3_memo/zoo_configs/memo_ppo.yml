@@ -183,7 +183,10 @@ sb3_memo/DarkKeyToDoorTrial-v0:
 # agents learn to wait at the maze's centre. With one object and progress paid only towards a target already seen
 # (--env-kwargs n_objects:1 sighted_shaping:True, 1M, 3 seeds, 1166-1388 s per run): the first in-context gain, SPL
 # rising over a trial's episodes (balanced gain IQM +0.10, memoryless PPO -0.02; without the reward in the token
-# +0.08 against +0.02), the memoryless PPO still succeeding more often (docs/guide/learning_log.md, MultiGoalPointMaze trial).
+# +0.08 against +0.02), the memoryless PPO still succeeding more often. With three objects and that option (1M, 3
+# seeds, 1333-2560 s per run beside other runs): a larger gain in 2 of 3 seeds (SPL IQM +0.09 against +0.02), from a
+# weaker first episode; without the reward in the token no clear gain (+0.05 against +0.03) (docs/guide/learning_log.md,
+# MultiGoalPointMaze trial).
 sb3_memo/MultiGoalPointMazeTrial-v0:
   normalize: True
   n_envs: 4
