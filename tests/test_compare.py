@@ -143,6 +143,7 @@ def test_summary_and_outputs_keep_finished_runs_of_an_interrupted_comparison(tmp
         (["--env", "NoSuchEnv-v0"], "unknown env 'NoSuchEnv-v0'"),
         (["--env", "sb3_memo/TMaze50-v0", "--algos", "memo_ppo", "nope"], "unknown algo 'nope'"),
         (["--env", "sb3_memo/TMaze50-v0", "--seeds", "0"], "--seeds must be >= 1, got 0"),
+        (["--env", "sb3_memo/TMaze50-v0", "--first-seed", "-1"], "--first-seed must be >= 0, got -1"),
         (["--env", "sb3_memo/TMaze200-v0", "--algos", "memo_ppo"], "memo_ppo.yml has no entry 'sb3_memo/TMaze200-v0'"),
         (["--env", "sb3_memo/TMaze50-v0", "--algos", "memo_rmt"], "memo_rmt.yml not found"),
         (["--env", "sb3_memo/TMaze50-v0", "--eval-trial-steps", "200"], "--eval-trial-steps needs a trial env"),
@@ -235,6 +236,22 @@ def test_smoke_is_a_few_thousand_steps(conf_dir, tmp_path):
     args = parser.parse_args(["--env", "sb3_memo/TMaze50-v0", "--algos", "memo_ppo", "--smoke", "--conf-dir", str(conf_dir)])
     args.n_evals, args.out = 2, str(tmp_path)
     assert {spec.timesteps for spec in compare.plan_runs(args)} == {compare.SMOKE_STEPS}
+
+
+def test_first_seed_shifts_the_seeds_and_resume_keeps_them(conf_dir, tmp_path):
+    import argparse
+
+    parser = argparse.ArgumentParser()
+    compare.add_arguments(parser)
+    common = ["--env", "sb3_memo/TMaze50-v0", "--algos", "memo_ppo", "ppo_lstm", "--conf-dir", str(conf_dir)]
+    args = parser.parse_args([*common, "--seeds", "2", "--first-seed", "3"])
+    args.n_evals, args.out = 2, str(tmp_path)
+    specs = compare.plan_runs(args)
+    assert [(s.algo, s.seed) for s in specs] == [("memo_ppo", 3), ("ppo_lstm", 3), ("memo_ppo", 4), ("ppo_lstm", 4)]
+    meta = {key: None for key in compare.RESUME_KEYS} | {"algos": ["memo_ppo"], "seeds": 2, "first_seed": 3, "entries": {}}
+    runs = [record("memo_ppo", seed, [0.5]) for seed in (0, 3, 4)]
+    (tmp_path / "results.json").write_text(json.dumps({**meta, "runs": runs}))
+    assert [r["seed"] for r in compare.finished_runs(tmp_path, meta)] == [3, 4]  # seed 0 is not this comparison's
 
 
 def test_resume_needs_out(capsys):

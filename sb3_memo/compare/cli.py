@@ -49,7 +49,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--algos", nargs="+", default=["memo_ppo", "ppo_lstm"], help="zoo algo names (default: memo_ppo ppo_lstm)"
     )
-    parser.add_argument("--seeds", type=int, default=3, help="seeds per algo: 0 .. N-1 (default 3)")
+    parser.add_argument("--seeds", type=int, default=3, help="seeds per algo: first .. first+N-1 (default 3)")
+    parser.add_argument(
+        "--first-seed", type=int, default=0, help="the first seed, e.g. 3 with --seeds 3 for seeds 3, 4, 5 (default 0)"
+    )
     parser.add_argument("--timesteps", type=int, default=None, help="env-steps per run (default: the config's n_timesteps)")
     parser.add_argument(
         "--quick", action="store_true", help=f"a short run: {QUICK_FRACTION:.0%}% of the config budget, 4 evaluations"
@@ -151,6 +154,7 @@ def main(args: argparse.Namespace) -> int:
         "env": args.env,
         "algos": list(args.algos),
         "seeds": args.seeds,
+        "first_seed": args.first_seed,
         "timesteps": specs[0].timesteps,
         "params": {k: repr(v) for k, v in (args.params or {}).items()},
         "env_kwargs": {k: repr(v) for k, v in (args.env_kwargs or {}).items()},

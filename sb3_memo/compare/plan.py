@@ -217,6 +217,8 @@ def _check_options(args: argparse.Namespace) -> None:
 
     if args.seeds < 1:
         raise CompareError(f"--seeds must be >= 1, got {args.seeds}")
+    if getattr(args, "first_seed", 0) < 0:
+        raise CompareError(f"--first-seed must be >= 0, got {args.first_seed}")
     if args.timesteps is not None and args.timesteps < 1:
         raise CompareError(f"--timesteps must be >= 1, got {args.timesteps}")
     if args.env not in gym.envs.registry:
@@ -236,7 +238,7 @@ def plan_runs(args: argparse.Namespace) -> list[RunSpec]:
     Check the command's input and list its runs: every algorithm for every seed.
 
     :param args: Parsed ``sb3-memo compare`` options.
-    :return: The runs, seed-major (``seed 0`` of every algorithm first), so early results cover every algorithm.
+    :return: The runs, seed-major (the first seed of every algorithm first), so early results cover every algorithm.
     :raise CompareError: On bad input, with a one-line message.
     """
     import rl_zoo3.import_envs  # noqa: F401  (registers CartPoleNoVel-v1 and the other NoVel envs)
@@ -293,7 +295,7 @@ def plan_runs(args: argparse.Namespace) -> list[RunSpec]:
             entry=entries[algo],
             matched_default=algo in defaulted,
         )
-        for seed in range(args.seeds)
+        for seed in range(getattr(args, "first_seed", 0), getattr(args, "first_seed", 0) + args.seeds)
         for algo in args.algos
     ]
 

@@ -185,7 +185,8 @@ def finished_in(earlier: dict[str, Any], meta: dict[str, Any]) -> list[dict[str,
     # An algo whose config entry changed (an edited file, another --conf-dir) is run again, seed by seed.
     entries = json.loads(json.dumps(meta.get("entries", {}), default=str))
     same_entry = {algo for algo in meta["algos"] if earlier.get("entries", {}).get(algo) == entries.get(algo)}
-    wanted = {(algo, seed) for algo in same_entry for seed in range(meta["seeds"])}
+    first = meta.get("first_seed", 0)
+    wanted = {(algo, seed) for algo in same_entry for seed in range(first, first + meta["seeds"])}
     return [r for r in earlier.get("runs", []) if r.get("status") == "done" and (r["algo"], r["seed"]) in wanted]
 
 
