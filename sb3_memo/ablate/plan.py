@@ -146,6 +146,7 @@ def _compare_args(args: argparse.Namespace) -> argparse.Namespace:
         env=args.env,
         algos=[ZOO_ALGO],
         seeds=args.seeds,
+        first_seed=0,
         timesteps=args.timesteps,
         quick=args.quick,
         smoke=args.smoke,

@@ -217,7 +217,7 @@ def _check_options(args: argparse.Namespace) -> None:
 
     if args.seeds < 1:
         raise CompareError(f"--seeds must be >= 1, got {args.seeds}")
-    if getattr(args, "first_seed", 0) < 0:
+    if args.first_seed < 0:
         raise CompareError(f"--first-seed must be >= 0, got {args.first_seed}")
     if args.timesteps is not None and args.timesteps < 1:
         raise CompareError(f"--timesteps must be >= 1, got {args.timesteps}")
@@ -295,7 +295,7 @@ def plan_runs(args: argparse.Namespace) -> list[RunSpec]:
             entry=entries[algo],
             matched_default=algo in defaulted,
         )
-        for seed in range(getattr(args, "first_seed", 0), getattr(args, "first_seed", 0) + args.seeds)
+        for seed in range(args.first_seed, args.first_seed + args.seeds)
         for algo in args.algos
     ]
 

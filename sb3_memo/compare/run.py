@@ -299,7 +299,7 @@ def build_runs(argv: list[str], seed: int, out: str | Path) -> list[tuple[RunSpe
     Build one seed's runs of an ``sb3-memo compare`` command in this process, untrained, exactly as compare builds
     them: for scripts that time, patch or instrument a zoo entry (``benchmarks/``).
 
-    :param argv: compare's options without ``--seeds``, ``--n-evals`` and ``--out``, such as
+    :param argv: compare's options without ``--seeds``, ``--first-seed``, ``--n-evals`` and ``--out``, such as
         ``["--env", "CartPoleNoVel-v1", "--algos", "memo_ppo", "--params", "frame_stack:2"]``.
     :param seed: The seed to build.
     :param out: The folder for the zoo's run folders and logs.
@@ -310,8 +310,8 @@ def build_runs(argv: list[str], seed: int, out: str | Path) -> list[tuple[RunSpe
 
     parser = argparse.ArgumentParser()
     add_arguments(parser)
-    args = parser.parse_args([*argv, "--seeds", str(seed + 1), "--n-evals", "1", "--out", str(out)])
-    specs = [spec for spec in plan_runs(args) if spec.seed == seed]
+    args = parser.parse_args([*argv, "--seeds", "1", "--first-seed", str(seed), "--n-evals", "1", "--out", str(out)])
+    specs = plan_runs(args)
     with contextlib.redirect_stdout(io.StringIO()):  # rl-zoo3 prints every entry's hyperparameters
         return [(spec, *_experiment(spec, None, None)) for spec in specs]
 
