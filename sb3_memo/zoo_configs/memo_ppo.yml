@@ -37,8 +37,9 @@ default:
 # turns with ppo_lstm's entry in one process (benchmarks/entry_wall_time.py, seeds 0-5): 0.91-1.09x its wall time,
 # finals 500, 470.6, 497.5, 194.6, 204.8, 147.2 (ppo_lstm 296.8, 263.2, 500, 492.5, 500, 500). Seeds 6-11
 # (2026-12-25, `--seeds 3 --first-seed 6`, then 9): 420.6, 500, 497.8, 194.8, 466.0, 482.9, 201-253 s per run, so 7
-# of 12 at 475 (IQM 478); ppo_lstm's seeds 6-8 306.5, 500, 429.0. gamma 0.99 with normalize True did better, 9 of 12
-# (IQM 495), but gamma is matched with ppo_lstm.yml (learning_log.md, "The longer horizon at twelve seeds").
+# of 12 at 475 (IQM 478); ppo_lstm's seeds 6-11 306.5, 500, 429.0, 419.3, 500, 222.1 (7 of 12, IQM 477). gamma 0.99
+# with normalize True did better, 9 of 12 (IQM 495), but gamma is matched with ppo_lstm.yml (learning_log.md, "The
+# longer horizon at twelve seeds").
 CartPoleNoVel-v1:
   normalize: "{'norm_obs': True, 'norm_reward': False}"
   n_envs: 8
